@@ -1,0 +1,202 @@
+"""The 3D view: the live MuJoCo scene mirrored by mjviser, plus the step's overlays.
+
+Overlays, all in the world (robot base) frame:
+- the camera point cloud, back-projected from the latest observation's depth;
+- the camera frustum with a thumbnail of the colour image;
+- the grounding's scene point cloud (what the motion planner saw);
+- the planned TCP path as a curve with a few pose axes along it.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+import viser
+import viser.transforms as vtf
+from mjviser import ViserMujocoScene
+
+from novaplan_core.sim.world import SimWorld
+from novaplan_core.types import Observation
+
+MAX_CLOUD_POINTS = 30_000
+"""Camera points sent to the browser per observation (subsampled evenly)."""
+PATH_AXES = 8
+"""TCP pose axes drawn along the planned path."""
+THUMBNAIL_STRIDE = 4
+"""Pixel stride of the colour thumbnail shown on the camera frustum."""
+
+
+def depth_to_world_points(obs: Observation, max_points: int = MAX_CLOUD_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project the valid depth pixels of ``obs`` into the world frame.
+
+    Args:
+        obs: The observation; ``depth`` (H, W) float32 metres, 0 where invalid.
+        max_points: Upper bound on the points returned; valid pixels are taken on
+            a square pixel grid so the cloud stays uniform over the image.
+
+    Returns:
+        points: (N, 3) float32, metres, world frame.
+        colors: (N, 3) uint8 RGB of the same pixels.
+    """
+    depth = np.asarray(obs.depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W); got shape {depth.shape}")
+    if max_points < 1:
+        raise ValueError(f"max_points={max_points} must be >= 1")
+    valid = np.isfinite(depth) & (depth > 0.0)
+    # A square pixel stride keeps the cloud a regular grid; striding the flat index
+    # list instead leaves moire bands across the table.
+    stride = max(1, int(np.ceil(np.sqrt(np.count_nonzero(valid) / max_points))))
+    grid = np.zeros_like(valid)
+    grid[::stride, ::stride] = True
+    v, u = np.nonzero(valid & grid)
+    if u.size > max_points:
+        keep = np.linspace(0, u.size - 1, max_points).astype(np.int64)
+        u, v = u[keep], v[keep]
+    z = depth[v, u]
+    k = obs.intrinsics
+    p_cam = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=1)
+    T = np.asarray(obs.T_world_cam, dtype=np.float64)
+    p_world = p_cam @ T[:3, :3].T + T[:3, 3]
+    return p_world.astype(np.float32), np.asarray(obs.rgb)[v, u].astype(np.uint8)
+
+
+class SceneView:
+    """Owns every scene-tree node of the console (robot mirror and overlays)."""
+
+    def __init__(self, server: viser.ViserServer, world: SimWorld):
+        self._server = server
+        self._world = world
+        # mjviser rescales the model's visual options in place; give it a private copy
+        # so the episode's offscreen camera keeps rendering the model it was built for.
+        self._model = copy.deepcopy(world.model)
+        self._snapshot = mujoco.MjData(self._model)
+        server.scene.set_up_direction("+z")
+        server.initial_camera.position = (1.45, -0.95, 0.85)
+        server.initial_camera.look_at = (0.40, 0.0, 0.10)
+        self.mujoco = ViserMujocoScene(server, self._model, num_envs=1)
+        # Overlays are drawn in the world frame: keep mjviser from recentring the
+        # scene on the first moving body.
+        self.mujoco.camera_tracking_enabled = False
+        self._cloud: viser.PointCloudHandle | None = None
+        self._frustum: viser.CameraFrustumHandle | None = None
+        self._grounded_cloud: viser.PointCloudHandle | None = None
+        self._path: viser.SplineCatmullRomHandle | None = None
+        self._path_axes: viser.BatchedAxesHandle | None = None
+        self.visible = {"cloud": True, "grounded_cloud": False, "path": True}
+        self.sync_robot()
+
+    def sync_robot(self) -> None:
+        """Copy the live body poses (under ``world.lock``) and redraw the robot and blocks."""
+        snap, live = self._snapshot, self._world.data
+        with self._world.lock:
+            np.copyto(snap.qpos, live.qpos)
+            np.copyto(snap.xpos, live.xpos)
+            np.copyto(snap.xmat, live.xmat)
+            if self._model.nmocap:
+                np.copyto(snap.mocap_pos, live.mocap_pos)
+                np.copyto(snap.mocap_quat, live.mocap_quat)
+        self.mujoco.update_from_mjdata(snap)
+
+    def show_observation(self, obs: Observation) -> None:
+        """Camera point cloud and frustum (with a thumbnail) from one observation."""
+        points, colors = depth_to_world_points(obs)
+        T = np.asarray(obs.T_world_cam, dtype=np.float64)
+        wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
+        k = obs.intrinsics
+        fov_y = 2.0 * float(np.arctan2(k.height / 2.0, k.fy))
+        thumb = np.ascontiguousarray(np.asarray(obs.rgb)[::THUMBNAIL_STRIDE, ::THUMBNAIL_STRIDE])
+        with self._server.atomic():
+            self._cloud = self._server.scene.add_point_cloud(
+                "/camera/cloud", points, colors, point_size=0.007, point_shape="square",
+                visible=self.visible["cloud"],
+            )
+            self._frustum = self._server.scene.add_camera_frustum(
+                "/camera/frustum", fov=fov_y, aspect=k.width / k.height, scale=0.12,
+                thickness=0.003, color=(40, 120, 220), image=thumb, format="jpeg",
+                jpeg_quality=80, wxyz=wxyz, position=T[:3, 3],
+            )
+
+    def show_grounding(self, Ts_world_tcp: np.ndarray | None, points_world: np.ndarray | None,
+                       colors: np.ndarray | None) -> None:
+        """The planned TCP path and the scene cloud the plan was grounded on.
+
+        Args:
+            Ts_world_tcp: (N, 4, 4) planned TCP poses, world frame, metres.
+            points_world: (M, 3) scene points, world frame, metres.
+            colors: (M, 3) uint8 colours of ``points_world``.
+        """
+        with self._server.atomic():
+            if points_world is not None and len(points_world) > 0:
+                pts = np.asarray(points_world, dtype=np.float32).reshape(-1, 3)
+                if pts.shape[0] > MAX_CLOUD_POINTS:
+                    pts_idx = np.linspace(0, pts.shape[0] - 1, MAX_CLOUD_POINTS).astype(np.int64)
+                else:
+                    pts_idx = np.arange(pts.shape[0])
+                cols = (
+                    np.asarray(colors, dtype=np.uint8).reshape(-1, 3)[pts_idx]
+                    if colors is not None and len(colors) == pts.shape[0] else (230, 140, 40)
+                )
+                self._grounded_cloud = self._server.scene.add_point_cloud(
+                    "/grounding/cloud", pts[pts_idx], cols, point_size=0.004,
+                    visible=self.visible["grounded_cloud"],
+                )
+            self.clear_path()
+            if Ts_world_tcp is None:
+                return
+            Ts = np.asarray(Ts_world_tcp, dtype=np.float64).reshape(-1, 4, 4)
+            if Ts.shape[0] < 2:
+                return
+            positions = Ts[:, :3, 3]
+            self._path = self._server.scene.add_spline_catmull_rom(
+                "/grounding/tcp_path", positions, thickness=0.006, color=(255, 0, 200),
+                visible=self.visible["path"],
+            )
+            pick = np.unique(np.linspace(0, Ts.shape[0] - 1, PATH_AXES).astype(np.int64))
+            self._path_axes = self._server.scene.add_batched_axes(
+                "/grounding/tcp_axes", batched_wxyzs=vtf.SO3.from_matrix(Ts[pick, :3, :3]).wxyz,
+                batched_positions=positions[pick], axes_length=0.04, axes_radius=0.003,
+                visible=self.visible["path"],
+            )
+
+    def clear_path(self) -> None:
+        """Remove the planned path (a new step is being planned)."""
+        for handle in (self._path, self._path_axes):
+            if handle is not None:
+                handle.remove()
+        self._path = self._path_axes = None
+
+    def set_visible(self, layer: str, visible: bool) -> None:
+        """Show or hide one overlay layer: "cloud", "grounded_cloud" or "path"."""
+        if layer not in self.visible:
+            raise ValueError(f"unknown layer {layer!r}; known: {sorted(self.visible)}")
+        self.visible[layer] = visible
+        handles = {
+            "cloud": (self._cloud, self._frustum),
+            "grounded_cloud": (self._grounded_cloud,),
+            "path": (self._path, self._path_axes),
+        }[layer]
+        for handle in handles:
+            if handle is not None:
+                handle.visible = visible
+
+
+def add_layer_controls(server: viser.ViserServer, view: SceneView) -> None:
+    """A collapsed "Layers" folder with one checkbox per overlay of ``view``."""
+    labels = {"cloud": "Camera point cloud", "grounded_cloud": "Grounding point cloud", "path": "Planned TCP path"}
+    with server.gui.add_folder("Layers", expand_by_default=False):
+        for layer, label in labels.items():
+            box = server.gui.add_checkbox(label, view.visible[layer])
+            box.on_update(_layer_toggle(view, layer))
+
+
+def _layer_toggle(view: SceneView, layer: str) -> Callable[[viser.GuiEvent[viser.GuiCheckboxHandle]], None]:
+    """Checkbox callback that shows or hides ``layer`` of ``view``."""
+
+    def toggle(event: viser.GuiEvent[viser.GuiCheckboxHandle]) -> None:
+        view.set_visible(layer, bool(event.target.value))
+
+    return toggle

@@ -1,0 +1,307 @@
+"""The operator console: one viser server over one simulated episode.
+
+``ConsoleApp`` wires the core's objects together and stays thin: the episode
+runs in ``EpisodeRunner`` on a daemon thread, every decision point goes through
+the shared ``OperatorSession``, and the panels only display events and turn
+clicks into ``Decision``s. Episode listeners run on the robot's thread, so they
+just record the status and hand the drawing to the console's UI thread.
+
+Example:
+    app = ConsoleApp(port=8080)
+    app.start()        # open http://127.0.0.1:8080
+    ...
+    app.stop()
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import viser
+
+from app.console.decision_panel import DecisionPanel
+from app.console.pump import UiPump
+from app.console.rollout_panel import RolloutPanel, top_rollout_id
+from app.console.scene_view import SceneView, add_layer_controls
+from app.console.status import ConsoleStatus
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.errors import ConfigError
+from novaplan_core.sim.world import SimWorld
+from novaplan_core.supervisor import Decision, DecisionRequest, OperatorSession
+
+if TYPE_CHECKING:
+    from novaplan_core.planning.loop import EpisodeEvent, EpisodeResult, EpisodeRunner
+
+log = logging.getLogger(__name__)
+
+EPISODE_JOIN_TIMEOUT_S = 10.0
+"""How long ``stop`` waits for the episode thread to wind down after aborting it, seconds."""
+
+
+class ConsoleApp:
+    """The viser operator console for one episode of a task.
+
+    Args:
+        host: Interface the viser server binds to.
+        port: Port of the viser server (viser takes the next free one if it is busy;
+            see ``port`` after ``start``).
+        task_name: Task for ``novaplan_core.tasks.make_task``.
+        seed: Seed of the world layout, the task and the episode.
+        cfg: Pipeline configuration; the paper's defaults when None.
+        runs_root: Directory the episode's run directory is created in.
+        autostart: Start the episode as soon as the console is up; otherwise the
+            operator presses "Start episode" (or call ``start_episode``).
+    """
+
+    def __init__(
+        self,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        task_name: str = "block_stacking",
+        seed: int = 0,
+        cfg: NovaPlanConfig | None = None,
+        runs_root: Path = Path("runs"),
+        autostart: bool = True,
+    ):
+        self._host = host
+        self._port = port
+        self._task_name = task_name
+        self._seed = seed
+        self._cfg = cfg or NovaPlanConfig()
+        self._runs_root = Path(runs_root)
+        self._autostart = autostart
+        self._world = SimWorld(seed)
+        self._session = OperatorSession()
+        self._session.listeners.append(self._on_request)
+        self._status = ConsoleStatus()
+        self._pump = UiPump(self._handle, self._redraw)
+        self._server: viser.ViserServer | None = None
+        self._scene: SceneView | None = None
+        self._decisions: DecisionPanel | None = None
+        self._rollouts: RolloutPanel | None = None
+        self._runner: EpisodeRunner | None = None
+        self._thread: threading.Thread | None = None
+        self._result: EpisodeResult | None = None
+        self._top_rollout: int | None = None
+        self._episode_lock = threading.Lock()
+
+    # -- public API ------------------------------------------------------------
+
+    @property
+    def world(self) -> SimWorld:
+        """The live simulated world (take ``world.lock`` to read ``world.data``)."""
+        return self._world
+
+    @property
+    def session(self) -> OperatorSession:
+        """The operator session the episode's decisions go through (shareable with the HTTP API)."""
+        return self._session
+
+    @property
+    def runner(self) -> EpisodeRunner | None:
+        """The episode runner, once the episode has been started."""
+        return self._runner
+
+    @property
+    def server(self) -> viser.ViserServer | None:
+        """The viser server, once ``start`` has been called."""
+        return self._server
+
+    @property
+    def result(self) -> EpisodeResult | None:
+        """What ``EpisodeRunner.run`` returned, once the episode thread has finished."""
+        return self._result
+
+    @property
+    def status_text(self) -> str:
+        """The status line (markdown): step, activity and what the system waits for."""
+        return self._status.text
+
+    @property
+    def port(self) -> int:
+        """The port actually bound (after ``start``), else the one requested."""
+        return self._server.get_port() if self._server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        """Address to open in a browser."""
+        return f"http://{self._host}:{self.port}"
+
+    @property
+    def episode_running(self) -> bool:
+        """True while the episode thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> None:
+        """Bind the viser server, build the UI and (if ``autostart``) start the episode."""
+        if self._server is not None:
+            raise RuntimeError("ConsoleApp.start() was already called")
+        server = viser.ViserServer(host=self._host, port=self._port, label="NovaPlan console", verbose=False)
+        self._server = server
+        server.gui.configure_theme(control_width="large", show_share_button=False)
+        self._decisions = DecisionPanel(
+            server,
+            on_decision=self._submit,
+            on_estop=self.estop,
+            on_auto_approve=self._session.set_auto_approve,
+            on_start=self._start_clicked,
+            on_candidate=lambda rid: self._pump.post(("candidate", rid)),
+        )
+        self._rollouts = RolloutPanel(server)
+        self._scene = SceneView(server, self._world)
+        add_layer_controls(server, self._scene)
+        self._pump.start()
+        if self._autostart:
+            self.start_episode()
+        else:
+            self._decisions.set_start_available(True)
+        self._pump.post(("refresh", None))
+
+    def start_episode(self) -> None:
+        """Build the task and the runner and run the episode on a daemon thread.
+
+        Raises:
+            RuntimeError: If an episode was already started (one per console).
+        """
+        with self._episode_lock:
+            if self._runner is not None:
+                raise RuntimeError("this console already ran its episode; start a new console for another")
+            # Deferred: the loop pulls in the whole pipeline, which the UI modules do not need.
+            from novaplan_core.planning.loop import EpisodeRunner
+            from novaplan_core.tasks import make_task
+
+            task = make_task(self._task_name, self._seed)
+            self._runner = EpisodeRunner(
+                self._world, task, self._session, self._cfg, runs_root=self._runs_root,
+                seed=self._seed, listeners=[self._on_event],
+            )
+            self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
+            self._thread.start()
+        if self._decisions is not None:
+            self._decisions.set_start_available(False)
+
+    def estop(self) -> None:
+        """E-STOP: halt the arm, abort the episode and lock the decision buttons."""
+        if self._runner is not None:
+            self._runner.stop_event.set()
+        self._session.abort()
+        self._status.on_stop("Arm halted, episode aborted by the operator.")
+        if self._decisions is not None:
+            self._decisions.disable_all()
+            self._decisions.set_start_available(False)
+        self._pump.post(("refresh", None))
+
+    def stop(self) -> None:
+        """Abort any running episode, then shut the UI thread and the viser server down."""
+        if self._runner is not None:
+            self._runner.stop_event.set()
+        self._session.abort()
+        if self._thread is not None:
+            self._thread.join(timeout=EPISODE_JOIN_TIMEOUT_S)
+            if self._thread.is_alive():
+                log.warning("episode thread still running %.0f s after abort", EPISODE_JOIN_TIMEOUT_S)
+        self._pump.stop()
+        if self._server is not None:
+            self._server.stop()
+
+    # -- episode thread ----------------------------------------------------------
+
+    def _run_episode(self) -> None:
+        runner = self._runner
+        if runner is None:
+            return
+        try:
+            self._result = runner.run()
+            self._status.on_episode_end("Episode finished.")
+        except Exception as exc:  # the console stays up to show what went wrong
+            log.exception("episode failed")
+            self._status.on_episode_end(f"Episode failed: {type(exc).__name__}: {exc}")
+        finally:
+            self._pump.post(("episode_end", None))
+
+    def _on_event(self, event: EpisodeEvent) -> None:
+        """Episode listener: record the status now, draw later on the UI thread."""
+        self._status.on_event(event)
+        if event.kind == "tick":
+            self._pump.mark_dirty()
+        else:
+            self._pump.post(("event", event))
+
+    def _on_request(self, request: DecisionRequest | None) -> None:
+        """Operator-session listener: a decision became pending (or was resolved)."""
+        self._status.on_request(request)
+        self._pump.post(("request", request))
+
+    # -- UI thread ---------------------------------------------------------------
+
+    def _handle(self, item: tuple[str, Any]) -> None:
+        kind, value = item
+        if self._decisions is None or self._rollouts is None or self._scene is None:
+            return
+        if kind == "event":
+            self._show_event(value, self._scene, self._rollouts, self._decisions)
+        elif kind == "request":
+            if not self._status.finished:
+                self._decisions.show_request(value, self._top_rollout)
+        elif kind == "candidate":
+            self._rollouts.show_candidate_flow(int(value))
+        elif kind == "episode_end":
+            self._decisions.disable_all()
+            self._scene.sync_robot()
+        self._decisions.set_status(self._status.text)
+
+    def _show_event(self, event: EpisodeEvent, scene: SceneView, rollouts: RolloutPanel,
+                    decisions: DecisionPanel) -> None:
+        data = event.data
+        if event.kind == "observation":
+            scene.show_observation(data["obs"])
+            scene.sync_robot()
+        elif event.kind == "rollouts_scored":
+            scores = list(data.get("scores", []))
+            self._top_rollout = top_rollout_id(scores)
+            rollouts.show_scored(
+                data["grid_image"], list(data.get("flow_images", [])), scores, data.get("proposal"),
+            )
+            scene.clear_path()
+        elif event.kind == "grounded":
+            if data.get("flow_image") is not None:
+                rollouts.show_grounded_flow(data["flow_image"])
+            scene.show_grounding(data.get("Ts_world_tcp"), data.get("points_world"), data.get("colors"))
+        elif event.kind == "trajectory_planned":
+            decisions.show_safety(data.get("safety"))
+        elif event.kind in ("episode_done", "error"):
+            decisions.disable_all()
+            scene.sync_robot()
+        else:
+            scene.sync_robot()
+
+    def _redraw(self) -> None:
+        if self._scene is not None:
+            self._scene.sync_robot()
+        if self._decisions is not None:
+            self._decisions.set_status(self._status.text)
+
+    # -- viser callbacks -----------------------------------------------------------
+
+    def _submit(self, decision: Decision) -> None:
+        try:
+            self._session.submit(decision)
+        except ConfigError as exc:
+            self._status.set_note(f"Not accepted: {exc}")
+            self._pump.post(("request", self._session.pending))
+            return
+        self._status.set_note(f"Sent: {decision.action}" + (
+            f" {decision.rollout_id}" if decision.rollout_id is not None else ""))
+        self._pump.post(("refresh", None))
+
+    def _start_clicked(self) -> None:
+        try:
+            self.start_episode()
+        except Exception as exc:  # shown to the operator instead of dying in a viser worker
+            log.exception("could not start the episode")
+            self._status.set_note(f"Could not start: {exc}")
+            self._pump.post(("refresh", None))

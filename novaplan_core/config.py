@@ -1,0 +1,184 @@
+"""Every tunable number of the pipeline, with the paper's defaults, in one place.
+
+Each field says what it is and its unit. Library code takes these dataclasses as
+plain arguments; the CLI builds them (and may override fields). Validation raises
+``ConfigError`` naming the bad value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from novaplan_core.errors import ConfigError
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not (lo <= value <= hi):
+        raise ConfigError(f"{name}={value!r} is out of range; allowed: [{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class DepthCalibrationConfig:
+    """Affine calibration of generated depth against the frame-0 sensor depth."""
+
+    ransac_iterations: int = 1000
+    """RANSAC iterations for (s, t) in D_metric = s * D_gen + t."""
+    inlier_threshold_m: float = 0.15
+    """tau: absolute residual below which a pixel is an inlier, metres."""
+    valid_depth_min_m: float = 0.3
+    """Sensor depths below this are ignored, metres (the D455 minimum range is ~0.4 m)."""
+    valid_depth_max_m: float = 6.0
+    """Sensor depths above this are ignored, metres."""
+    min_region_size_px: int = 50
+    """Connected components of the valid mask smaller than this are 'pepper noise', pixels."""
+    min_calib_pixels: int = 500
+    """Fewer valid pixels than this after filtering is a CalibrationError."""
+    seed: int = 0
+    """RNG seed for the RANSAC samples."""
+
+    def __post_init__(self) -> None:
+        if self.ransac_iterations < 1:
+            raise ConfigError(f"ransac_iterations={self.ransac_iterations} must be >= 1")
+        _check_range("inlier_threshold_m", self.inlier_threshold_m, 1e-6, 10.0)
+        if not self.valid_depth_min_m < self.valid_depth_max_m:
+            raise ConfigError(
+                f"valid_depth_min_m={self.valid_depth_min_m} must be below "
+                f"valid_depth_max_m={self.valid_depth_max_m}"
+            )
+
+
+@dataclass(frozen=True)
+class ObjectFlowConfig:
+    """2D tracking, 3D lifting and per-frame-pair rigid fitting of the target object."""
+
+    num_keypoints: int = 256
+    """K: keypoints sampled in the first-frame object mask."""
+    lk_window_px: int = 15
+    """Lucas-Kanade window side, pixels."""
+    lk_pyramid_levels: int = 3
+    """Pyramid levels for Lucas-Kanade."""
+    fb_max_error_px: float = 1.0
+    """Forward-backward consistency: a track point is visible if it returns within this, pixels."""
+    change_threshold: int = 12
+    """Grey-level change between frames that marks a pixel as moving, 0-255."""
+    max_foreign_share: float = 0.2
+    """A point is dropped when more than this share of its LK window is other moving content."""
+    kabsch_ransac_iterations: int = 1000
+    """RANSAC iterations over minimal 3-point subsets per frame pair."""
+    kabsch_inlier_threshold_m: float = 0.01
+    """Point residual below which a point is a Kabsch inlier, metres (the reference uses 0.02 m; our blocks are 5 cm)."""
+    reacquire_depth_tol_m: float = 0.01
+    """A lost point is re-acquired where its predicted depth matches the observed depth within this, metres."""
+    min_visible_points: int = 6
+    """A frame pair needs at least this many points visible in both frames."""
+    min_motion_px: float = 3.0
+    """Median track displacement below which the object counts as not moved, pixels."""
+    seed: int = 0
+    """RNG seed for keypoint sampling and RANSAC."""
+
+
+@dataclass(frozen=True)
+class SwitchConfig:
+    """Object-flow / hand-flow switching (contract section 6)."""
+
+    theta_max_deg: float = 45.0
+    """theta_max: switch to hand flow when any adjacent-pair rotation exceeds this, degrees."""
+
+    def __post_init__(self) -> None:
+        _check_range("theta_max_deg", self.theta_max_deg, 0.0, 180.0)
+
+
+@dataclass(frozen=True)
+class HandCalibrationConfig:
+    """Dual-anchor hand-flow calibration (paper appendix)."""
+
+    epsilon_grasp: float = 0.9
+    """epsilon: new-mask-area ratio marking the interaction interval, grasp mode."""
+    epsilon_non_prehensile: float = 0.95
+    """epsilon for non-prehensile (poke) mode."""
+    fingertip_radius_px: int = 15
+    """Radius of each projected fingertip circle, pixels."""
+    delta_grasp_m: float = 0.05
+    """delta: distance to the release position that starts the drift ramp, grasp mode, metres."""
+    delta_non_prehensile_m: float = 0.02
+    """delta for non-prehensile mode, metres."""
+    max_out_of_frame: float = 0.30
+    """Reject a rollout's hand flow when more than this fraction of the hand mask is outside the image."""
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Grasp proposal and hand-guided selection."""
+
+    num_candidates: int = 5000
+    """N: grasp candidates generated per object."""
+    contact_max_dist_m: float = 0.05
+    """Discard grasps whose palm line is farther than this from the contact fingertips, metres."""
+    collision_threshold_m: float = 0.001
+    """Scene points (minus the object) closer than this to the gripper mean collision, metres."""
+    support_radius_m: float = 0.005
+    """Object points within this of the gripper opening count as support, metres."""
+    tcp_offset_m: float = 0.13
+    """Distance from the FR3 flange (attachment_site) to the gripper TCP along +Z, metres."""
+    max_opening_m: float = 0.085
+    """Parallel-jaw stroke (Robotiq 2F-85), metres."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """High-level planning and rollout search."""
+
+    num_candidates: int = 2
+    """N_c: sub-goal candidates (beams) kept per step."""
+    rollouts_per_proposal: int = 4
+    """L: video rollouts generated per proposal while planning."""
+    execution_rollouts: int = 8
+    """Rollouts regenerated per video backend at execution time."""
+    num_frames: int = 41
+    """Frames per generated video."""
+    fps: int = 16
+    """Frame rate of generated videos."""
+    max_recovery_attempts: int = 2
+    """Recovery attempts per step before the episode pauses for the operator."""
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Robot motion generation and execution."""
+
+    velocity_scale: float = 0.35
+    """Fraction of the FR3 joint velocity limits a trajectory may use."""
+    max_ee_speed_mps: float = 0.25
+    """Cartesian speed cap of the TCP, metres per second."""
+    pregrasp_height_m: float = 0.10
+    """Approach the grasp from this far above along -approach, metres."""
+    retreat_height_m: float = 0.10
+    """Retreat this far up after release, metres."""
+    ik_max_iterations: int = 200
+    """Damped-least-squares iterations per IK solve."""
+    ik_damping: float = 1e-3
+    """DLS damping lambda^2."""
+    ik_tolerance_m: float = 1e-4
+    """IK position tolerance, metres (orientation tolerance is this in radians x 10)."""
+    workspace_min: tuple[float, float, float] = (0.15, -0.55, 0.005)
+    """Lower corner of the allowed TCP box in the robot base frame, metres."""
+    workspace_max: tuple[float, float, float] = (0.85, 0.55, 0.70)
+    """Upper corner of the allowed TCP box in the robot base frame, metres."""
+
+
+@dataclass(frozen=True)
+class NovaPlanConfig:
+    """All sections together; what the CLI and the episode runner pass around."""
+
+    depth: DepthCalibrationConfig = field(default_factory=DepthCalibrationConfig)
+    object_flow: ObjectFlowConfig = field(default_factory=ObjectFlowConfig)
+    switch: SwitchConfig = field(default_factory=SwitchConfig)
+    hand: HandCalibrationConfig = field(default_factory=HandCalibrationConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON view, for the event log."""
+        return dataclasses.asdict(self)

@@ -1,0 +1,49 @@
+"""Exception hierarchy: one root, one class per failure kind."""
+
+
+class NovaPlanError(Exception):
+    """Root of every error the core raises on purpose."""
+
+
+class ConfigError(NovaPlanError, ValueError):
+    """A configuration value is out of its allowed range or unknown."""
+
+
+class ModelLoadError(NovaPlanError):
+    """A robot or scene model could not be built."""
+
+
+class CalibrationError(NovaPlanError):
+    """Depth or hand calibration could not be computed from the data given."""
+
+
+class TrackingError(NovaPlanError):
+    """Point tracking or rigid-motion fitting failed."""
+
+
+class PerceptionError(NovaPlanError):
+    """An object could not be found in the observation."""
+
+
+class GraspError(NovaPlanError):
+    """No valid grasp could be found."""
+
+
+class IKError(NovaPlanError):
+    """Inverse kinematics did not converge within limits."""
+
+
+class UnsafeTrajectory(NovaPlanError):
+    """A trajectory failed a safety check and must not reach the robot."""
+
+
+class EpisodeAborted(NovaPlanError):
+    """The supervisor (operator or API) aborted the episode."""
+
+
+class BackendError(NovaPlanError):
+    """A model backend returned an error or an unusable payload."""
+
+
+class BackendTimeout(BackendError):
+    """A model backend did not answer in time."""

@@ -1,0 +1,105 @@
+"""Rigid-motion fitting between corresponding 3D point sets (Kabsch), plain and RANSAC."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from novaplan_core.errors import TrackingError
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation R and translation t with Q ~= R P + t.
+
+    Args:
+        P: (N, 3) points at the earlier frame, metres.
+        Q: (N, 3) the same points at the later frame, metres.
+
+    Returns:
+        R (3, 3) proper rotation, t (3,) metres.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    if P.shape != Q.shape or P.ndim != 2 or P.shape[1] != 3 or len(P) < 3:
+        raise TrackingError(f"kabsch needs two (N>=3, 3) arrays of equal shape; got {P.shape} and {Q.shape}")
+    cp, cq = P.mean(axis=0), Q.mean(axis=0)
+    H = (P - cp).T @ (Q - cq)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
+    return R, cq - R @ cp
+
+
+def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch over a batch: P, Q (B, k, 3) -> R (B, 3, 3), t (B, 3)."""
+    cp, cq = P.mean(axis=1), Q.mean(axis=1)
+    H = np.einsum("bki,bkj->bij", P - cp[:, None], Q - cq[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    det = np.linalg.det(np.einsum("bji,bkj->bik", Vt, U))
+    D = np.tile(np.eye(3), (len(P), 1, 1))
+    D[:, 2, 2] = np.where(det < 0, -1.0, 1.0)
+    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)
+    t = cq - np.einsum("bij,bj->bi", R, cp)
+    return R, t
+
+
+@dataclass(frozen=True)
+class RigidFit:
+    """Result of a robust rigid fit Q ~= R P + t."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    """(N,) bool."""
+    rmse_m: float
+    """Root-mean-square residual over the inliers, metres."""
+
+    @property
+    def T(self) -> np.ndarray:
+        """(4, 4) homogeneous transform."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+    @property
+    def inlier_ratio(self) -> float:
+        return float(self.inliers.mean()) if self.inliers.size else 0.0
+
+
+def ransac_kabsch(
+    P: np.ndarray, Q: np.ndarray, *, iterations: int = 1000, threshold_m: float = 0.02,
+    rng: np.random.Generator | None = None,
+) -> RigidFit:
+    """Kabsch robust to outlier correspondences: RANSAC over 3-point subsets, then refit on inliers."""
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    n = len(P)
+    if P.shape != Q.shape or n < 3:
+        raise TrackingError(f"ransac_kabsch needs >= 3 correspondences of equal shape; got {P.shape}, {Q.shape}")
+    rng = rng or np.random.default_rng(0)
+    idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(min(iterations, 64))]) if n < 6 else \
+        rng.integers(0, n, size=(iterations, 3))
+    R, t = _batched_kabsch(P[idx], Q[idx])
+    res = np.linalg.norm(np.einsum("bij,nj->bni", R, P) + t[:, None] - Q[None], axis=2)
+    counts = (res < threshold_m).sum(axis=1)
+    best = int(np.argmax(counts))
+    inliers = res[best] < threshold_m
+    if inliers.sum() < 3:
+        inliers = np.ones(n, dtype=bool)
+    for _ in range(2):  # refit on the inlier set, then re-select inliers once
+        Rr, tr = kabsch(P[inliers], Q[inliers])
+        r = np.linalg.norm(P @ Rr.T + tr - Q, axis=1)
+        new = r < threshold_m
+        if new.sum() < 3:
+            break
+        inliers = new
+    Rr, tr = kabsch(P[inliers], Q[inliers])
+    r = np.linalg.norm(P[inliers] @ Rr.T + tr - Q[inliers], axis=1)
+    return RigidFit(R=Rr, t=tr, inliers=inliers, rmse_m=float(np.sqrt(np.mean(r**2))))
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Axis-angle magnitude of a rotation matrix, degrees: arccos((tr R - 1) / 2)."""
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)))

@@ -1,0 +1,206 @@
+"""Object flow: 3D keypoint tracks of the target and its 6-DoF motion per frame.
+
+T[t] is the frame-0 -> t object motion in the camera frame, composed from robust
+Kabsch fits between adjacent frames on the points visible in both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from novaplan_core.config import ObjectFlowConfig
+from novaplan_core.geometry.kabsch import ransac_kabsch, rotation_angle_deg
+from novaplan_core.perception.pointcloud import project, sample_depth, sample_depth_median, unproject
+from novaplan_core.perception.tracking import Tracks2D, lk_step, on_mask, sample_keypoints
+from novaplan_core.sim.scene import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class ObjectFlow:
+    """3D tracks and per-frame rigid motion of one object (camera frame, metres)."""
+
+    tracks: Tracks2D
+    points: np.ndarray
+    """(T, N, 3) lifted track points, camera frame, metres (NaN where unknown)."""
+    visible: np.ndarray
+    """(T, N) bool: 2D-visible with valid depth."""
+    Ts_motion: np.ndarray
+    """(T, 4, 4) object motion frame 0 -> t, camera frame; entry 0 identity."""
+    methods: tuple[str, ...]
+    """Per entry: "identity", "adjacent_ransac" or "failed_reused_previous"."""
+    valid_point_counts: tuple[int, ...]
+    inlier_ratios: tuple[float, ...]
+    rmse_by_step: tuple[float, ...]
+    rotation_degrees: tuple[float, ...]
+    """Axis-angle of each adjacent-pair rotation (T-1 entries), degrees."""
+    failed_steps: tuple[int, ...] = field(default=())
+
+    @property
+    def valid(self) -> bool:
+        """Contract rule: >= 2 frames and points, no failed step, finite rotations."""
+        return (
+            len(self.Ts_motion) >= 2 and self.points.shape[1] >= 2 and not self.failed_steps
+            and bool(np.all(np.isfinite(self.rotation_degrees)))
+        )
+
+    @property
+    def max_rotation_deg(self) -> float:
+        return float(max(self.rotation_degrees)) if self.rotation_degrees else 0.0
+
+    def record(self) -> dict:
+        """The contract's ``object_motion`` record."""
+        return {
+            "valid": self.valid,
+            "num_frames": int(len(self.Ts_motion)),
+            "has_relative_transforms": True,
+            "methods": list(self.methods),
+            "valid_point_counts": list(self.valid_point_counts),
+            "inlier_ratios": [float(x) for x in self.inlier_ratios],
+            "rmse_by_step": [float(x) for x in self.rmse_by_step],
+            "failed_frames": list(self.failed_steps),
+        }
+
+
+def lift_tracks(tracks: Tracks2D, depth_metric: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(T, N, 3) camera-frame points and (T, N) validity from 2D tracks and metric depth (T, H, W)."""
+    T, n, _ = tracks.uv.shape
+    pts = np.full((T, n, 3), np.nan)
+    ok = np.zeros((T, n), dtype=bool)
+    for t in range(T):
+        z = sample_depth(depth_metric[t], tracks.uv[t].astype(np.float64))
+        good = tracks.visible[t] & (z > 0) & np.isfinite(z)
+        pts[t, good] = unproject(tracks.uv[t][good].astype(np.float64), z[good], K)
+        ok[t] = good
+    return pts, ok
+
+
+def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: ObjectFlowConfig) -> dict:
+    """Compose adjacent-pair RANSAC-Kabsch fits into frame-0 -> t motions."""
+    T = len(points)
+    rng = np.random.default_rng(cfg.seed)
+    Ts = np.tile(np.eye(4), (T, 1, 1))
+    methods, counts, ratios, rmses, rots, failed = ["identity"], [int(visible[0].sum())], [1.0], [0.0], [], []
+    for t in range(1, T):
+        both = visible[t - 1] & visible[t]
+        k = int(both.sum())
+        counts.append(k)
+        if k < cfg.min_visible_points:
+            Ts[t] = Ts[t - 1]
+            methods.append("failed_reused_previous")
+            ratios.append(0.0)
+            rmses.append(float("nan"))
+            rots.append(0.0)
+            failed.append(t)
+            continue
+        fit = ransac_kabsch(
+            points[t - 1, both], points[t, both], iterations=cfg.kabsch_ransac_iterations,
+            threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng,
+        )
+        Ts[t] = fit.T @ Ts[t - 1]
+        methods.append("adjacent_ransac")
+        ratios.append(fit.inlier_ratio)
+        rmses.append(fit.rmse_m)
+        rots.append(rotation_angle_deg(fit.R))
+    return dict(
+        Ts_motion=Ts, methods=tuple(methods), valid_point_counts=tuple(counts), inlier_ratios=tuple(ratios),
+        rmse_by_step=tuple(rmses), rotation_degrees=tuple(rots), failed_steps=tuple(failed),
+    )
+
+
+def object_flow(
+    frames: np.ndarray, depth_metric: np.ndarray, masks: np.ndarray, K: CameraIntrinsics, cfg: ObjectFlowConfig,
+) -> ObjectFlow:
+    """Track keypoints sampled in the frame-0 mask, lift them to 3D and fit the object's motion.
+
+    Tracking and fitting are interleaved: LK moves the visible points one frame
+    (forward-backward and on-mask checks), the adjacent-pair RANSAC-Kabsch fit
+    gives the step motion and drops its outliers, and points lost to occlusion
+    are re-acquired where the composed motion reprojects them onto the object's
+    mask at the depth the camera sees there.
+
+    Args:
+        frames: (T, H, W, 3) uint8 RGB video.
+        depth_metric: (T, H, W) calibrated depth, metres.
+        masks: (T, H, W) bool object masks.
+        K: camera intrinsics.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    T = len(frames)
+    kp = sample_keypoints(masks[0], cfg.num_keypoints, rng)
+    n = len(kp)
+    grays = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+    core = [cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for m in masks]
+    uv = np.zeros((T, n, 2), dtype=np.float32)
+    pts = np.full((T, n, 3), np.nan)
+    ok = np.zeros((T, n), dtype=bool)
+    uv[0] = kp
+    z0 = sample_depth_median(depth_metric[0], kp.astype(np.float64), core[0])
+    ok[0] = z0 > 0
+    pts[0, ok[0]] = unproject(kp[ok[0]].astype(np.float64), z0[ok[0]], K)
+    X0 = pts[0].copy()
+    Ts = np.tile(np.eye(4), (T, 1, 1))
+    methods, counts, ratios, rmses, rots, failed = ["identity"], [int(ok[0].sum())], [1.0], [0.0], [], []
+    for t in range(1, T):
+        p1, good = lk_step(grays[t - 1], grays[t], uv[t - 1], cfg)
+        good &= ok[t - 1] & on_mask(core[t], p1)
+        # LK assumes one motion per window: drop points whose window sees something
+        # else move: pixels off the object in both frames that changed (an occluding hand).
+        changed = cv2.absdiff(grays[t], grays[t - 1]) > cfg.change_threshold
+        foreign = changed & ~masks[t] & ~masks[t - 1]
+        share = cv2.blur(foreign.astype(np.float32), (cfg.lk_window_px, cfg.lk_window_px))
+        near = share > cfg.max_foreign_share
+        good &= ~on_mask(near, uv[t - 1]) & ~on_mask(near, p1)
+        z = sample_depth_median(depth_metric[t], p1.astype(np.float64), core[t])
+        good &= z > 0
+        P1 = np.full((n, 3), np.nan)
+        P1[good] = unproject(p1[good].astype(np.float64), z[good], K)
+        k = int(good.sum())
+        counts.append(k)
+        if k < cfg.min_visible_points:
+            Ts[t] = Ts[t - 1]
+            methods.append("failed_reused_previous")
+            ratios.append(0.0)
+            rmses.append(float("nan"))
+            rots.append(0.0)
+            failed.append(t)
+        else:
+            fit = ransac_kabsch(
+                pts[t - 1, good], P1[good], iterations=cfg.kabsch_ransac_iterations,
+                threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng,
+            )
+            Ts[t] = fit.T @ Ts[t - 1]
+            methods.append("adjacent_ransac")
+            ratios.append(fit.inlier_ratio)
+            rmses.append(fit.rmse_m)
+            rots.append(rotation_angle_deg(fit.R))
+            idx = np.flatnonzero(good)
+            good[idx[~fit.inliers]] = False
+        # Re-acquire lost points where the rigid motion puts them on the visible surface.
+        lost = ~good & ~np.isnan(X0[:, 0])
+        if lost.any():
+            Xp = X0[lost] @ Ts[t][:3, :3].T + Ts[t][:3, 3]
+            uvp = project(Xp, K)
+            zp = sample_depth_median(depth_metric[t], uvp, core[t])
+            back = on_mask(core[t], uvp) & (np.abs(zp - Xp[:, 2]) < cfg.reacquire_depth_tol_m)
+            li = np.flatnonzero(lost)[back]
+            p1[li] = uvp[back]
+            P1[li] = unproject(uvp[back], zp[back], K)
+            good[li] = True
+        uv[t] = np.where(good[:, None], p1, uv[t - 1])
+        pts[t] = P1
+        ok[t] = good
+    tracks = Tracks2D(uv=uv, visible=ok)
+    return ObjectFlow(
+        tracks=tracks, points=pts, visible=ok, Ts_motion=Ts, methods=tuple(methods),
+        valid_point_counts=tuple(counts), inlier_ratios=tuple(ratios), rmse_by_step=tuple(rmses),
+        rotation_degrees=tuple(rots), failed_steps=tuple(failed),
+    )
+
+
+def object_moved_px(tracks: Tracks2D) -> float:
+    """Median 2D displacement from the first frame to the last visible position, pixels."""
+    d = np.linalg.norm(tracks.uv[-1] - tracks.uv[0], axis=1)
+    return float(np.median(d)) if d.size else 0.0

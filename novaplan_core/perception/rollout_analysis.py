@@ -1,0 +1,51 @@
+"""Everything measured on one generated video: metric depth, masks, object flow, flow image."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.perception.depth_calibration import DepthCalibration, calibrate_depth
+from novaplan_core.perception.object_flow import ObjectFlow, object_flow
+from novaplan_core.perception.pointcloud import depth_to_points, transform_points
+from novaplan_core.perception.segmentation import masks_video
+from novaplan_core.planning.images import flow_image
+from novaplan_core.types import Observation, Rollout
+
+
+@dataclass(frozen=True)
+class RolloutAnalysis:
+    """Measurements of one rollout, all from its pixels and the frame-0 sensor depth."""
+
+    rollout_id: int
+    calibration: DepthCalibration
+    depth_metric: np.ndarray
+    """(T, H, W) float32 calibrated depth, metres."""
+    masks: np.ndarray
+    """(T, H, W) bool masks of the tracked object."""
+    flow: ObjectFlow
+    flow_image: np.ndarray
+    """(H, W, 3) uint8 tracks over the first frame."""
+
+    def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics) -> np.ndarray | None:
+        """Mean visible surface point of the tracked object at frame t, world frame (or None)."""
+        pts, _ = depth_to_points(self.depth_metric[t], intrinsics, mask=self.masks[t])
+        if len(pts) < 20:
+            return None
+        pts = transform_points(T_world_cam, pts)
+        med = np.median(pts, axis=0)
+        return pts[np.linalg.norm(pts - med, axis=1) < 0.06].mean(axis=0)
+
+
+def analyze_rollout(rollout: Rollout, obs: Observation, cfg: NovaPlanConfig) -> RolloutAnalysis:
+    """Calibrate depth against ``obs`` and track the proposal's object through the video."""
+    cal = calibrate_depth(rollout.depth[0], obs.depth, cfg.depth)
+    depth = cal.apply(rollout.depth)
+    masks = masks_video(rollout.frames, rollout.proposal.track_object)
+    flow = object_flow(rollout.frames, depth, masks, obs.intrinsics, cfg.object_flow)
+    return RolloutAnalysis(
+        rollout_id=rollout.rollout_id, calibration=cal, depth_metric=depth, masks=masks, flow=flow,
+        flow_image=flow_image(rollout.frames[0], flow.tracks),
+    )

@@ -1,0 +1,58 @@
+"""What the camera says about the blocks: 3D positions from colour masks and depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from novaplan_core.perception.pointcloud import depth_to_points, transform_points
+from novaplan_core.perception.segmentation import HSV_RANGES, colour_mask
+from novaplan_core.types import Observation
+
+MIN_OBJECT_PIXELS = 40
+"""Fewer mask pixels than this and the object counts as not seen."""
+
+
+@dataclass(frozen=True)
+class PerceivedObject:
+    """One object as the camera sees it (world frame, metres)."""
+
+    name: str
+    """E.g. "blue block"."""
+    centroid: np.ndarray
+    """(3,) mean of the visible surface points."""
+    top_z: float
+    """Highest visible point (95th percentile), metres."""
+    num_pixels: int
+    points: np.ndarray
+    """(N, 3) visible surface points, world frame."""
+
+
+def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject | None:
+    """Locate the object of the given colour, or None when it is not visible."""
+    mask = colour_mask(obs.rgb, colour)
+    n = int(mask.sum())
+    if n < MIN_OBJECT_PIXELS:
+        return None
+    pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, mask=mask)
+    if len(pts_cam) < MIN_OBJECT_PIXELS:
+        return None
+    pts = transform_points(obs.T_world_cam, pts_cam)
+    # Drop the few depth pixels that straddle the object's silhouette.
+    med = np.median(pts, axis=0)
+    pts = pts[np.linalg.norm(pts - med, axis=1) < 0.06]
+    return PerceivedObject(
+        name=name, centroid=pts.mean(axis=0), top_z=float(np.percentile(pts[:, 2], 95)),
+        num_pixels=n, points=pts,
+    )
+
+
+def perceive_blocks(obs: Observation) -> dict[str, PerceivedObject]:
+    """All coloured blocks that are visible, keyed by colour."""
+    out = {}
+    for colour in HSV_RANGES:
+        obj = perceive_object(obs, f"{colour} block", colour)
+        if obj is not None:
+            out[colour] = obj
+    return out

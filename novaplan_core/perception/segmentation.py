@@ -1,0 +1,51 @@
+"""Object masks by colour (HSV thresholds), for the coloured blocks of the simulated world."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from novaplan_core.errors import PerceptionError
+
+# OpenCV HSV: H in [0, 180), S and V in [0, 255].
+HSV_RANGES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]] | tuple] = {
+    "red": (((0, 130, 50), (7, 255, 255)), ((172, 130, 50), (180, 255, 255))),
+    "yellow": (((18, 130, 60), (34, 255, 255)),),
+    "green": (((45, 130, 40), (85, 255, 255)),),
+    "blue": (((100, 130, 40), (130, 255, 255)),),
+}
+"""Hue/saturation/value boxes per colour name. Skin (S ~ 100) and the grey table fall outside."""
+
+
+def colour_of(name: str) -> str:
+    """The colour word in an object name like "blue block"."""
+    for word in name.lower().replace("_", " ").split():
+        if word in HSV_RANGES:
+            return word
+    raise PerceptionError(f"object name {name!r} has no known colour; known: {sorted(HSV_RANGES)}")
+
+
+def colour_mask(rgb: np.ndarray, colour: str, *, clean_px: int = 2) -> np.ndarray:
+    """(H, W) bool mask of pixels of the given colour, with specks removed."""
+    if colour not in HSV_RANGES:
+        raise PerceptionError(f"unknown colour {colour!r}; known: {sorted(HSV_RANGES)}")
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    mask = np.zeros(rgb.shape[:2], dtype=np.uint8)
+    for lo, hi in HSV_RANGES[colour]:
+        mask |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+    if clean_px > 0:
+        k = np.ones((2 * clean_px + 1, 2 * clean_px + 1), np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return mask > 0
+
+
+def object_mask(rgb: np.ndarray, name: str) -> np.ndarray:
+    """Mask of the named object (by its colour)."""
+    return colour_mask(rgb, colour_of(name))
+
+
+def masks_video(frames: np.ndarray, name: str) -> np.ndarray:
+    """(T, H, W) bool masks of the named object in every frame."""
+    c = colour_of(name)
+    return np.stack([colour_mask(f, c) for f in frames])

@@ -1,0 +1,107 @@
+"""From a chosen rollout to an end-effector path: object flow through a fixed grasp.
+
+After the grasp the object is assumed rigidly attached to the gripper, so the
+TCP follows T_world_tcp[t] = M_world[t] . T_world_tcp_grasp, with M_world[t] the
+object's frame-0 -> t motion expressed in the world frame. The path is framed by
+a pre-grasp approach, the grasp, the transport, the release and a retreat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.errors import TrackingError
+from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
+from novaplan_core.perception.rollout_analysis import RolloutAnalysis
+from novaplan_core.perception.scene_state import PerceivedObject
+from novaplan_core.planning.switching import flow_switch_record
+from novaplan_core.sim.scene import GRIPPER_STROKE
+from novaplan_core.types import Observation
+
+GRIPPER_OPEN = GRIPPER_STROKE / 2.0
+GRIPPER_CLOSED = 0.0
+MOTION_START_M = 0.003
+"""The transport starts at the first frame whose object displacement exceeds this, metres."""
+
+
+@dataclass(frozen=True)
+class GroundedMotion:
+    """The TCP waypoints of one step and the records NovaPlan writes next to them."""
+
+    flow_source: str
+    """"object" (hand flow arrives with the full grounding)."""
+    grasp: Grasp
+    Ts_world_tcp: np.ndarray
+    """(N, 4, 4) TCP waypoints, world frame."""
+    gripper: np.ndarray
+    """(N,) gripper half-opening at each waypoint, metres."""
+    labels: tuple[str, ...]
+    """(N,) what each waypoint is: pregrasp, grasp, close, transport, release, retreat."""
+    frame_indices: np.ndarray
+    """(K,) int64 video frames the transport waypoints come from."""
+    Ts_motion_cam: np.ndarray
+    """(K, 4, 4) object motion frame 0 -> frame_indices[k], camera frame."""
+    switch_record: dict
+
+    @property
+    def relative_ee_transforms(self) -> np.ndarray:
+        """NovaPlan's (K, 4, 4) deltas in the camera frame: delta[t] = T[t] T[t-1]^-1, entry 0 identity."""
+        out = np.tile(np.eye(4), (len(self.Ts_motion_cam), 1, 1))
+        for k in range(1, len(out)):
+            out[k] = self.Ts_motion_cam[k] @ np.linalg.inv(self.Ts_motion_cam[k - 1])
+        return out
+
+
+def _transport_frames(analysis: RolloutAnalysis, p0_cam: np.ndarray) -> np.ndarray:
+    """Frames from the last static one before the object moves to the end of its motion."""
+    path = np.array([(T @ p0_cam)[:3] for T in analysis.flow.Ts_motion])
+    disp = np.linalg.norm(path - path[0], axis=1)
+    moving = np.flatnonzero(disp > MOTION_START_M)
+    if moving.size == 0:
+        raise TrackingError("the object never moves in this rollout: nothing to ground")
+    start = max(0, int(moving[0]) - 1)
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    active = np.flatnonzero(step > 0.001)
+    end = int(active[-1]) + 1 if active.size else len(path) - 1
+    return np.arange(start, max(end, start + 1) + 1)
+
+
+def ground_object_flow(
+    analysis: RolloutAnalysis, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig,
+    *, x_ref: np.ndarray | None = None, T_world_park: np.ndarray | None = None,
+) -> GroundedMotion:
+    """Turn the object's tracked motion into TCP waypoints through a top-down grasp.
+
+    Args:
+        x_ref: preferred gripper closing axis (see ``top_down_grasp``).
+        T_world_park: if given, the path ends by returning the TCP there, out of the camera's way.
+    """
+    grasp = top_down_grasp(target.points, max_width_m=cfg.grasp.max_opening_m, x_ref=x_ref)
+    T_wc = obs.T_world_cam
+    T_cw = np.linalg.inv(T_wc)
+    p0_cam = T_cw @ np.append(target.centroid, 1.0)
+    frames = _transport_frames(analysis, p0_cam)
+    Ms = analysis.flow.Ts_motion[frames]
+    Ts_transport = np.array([T_wc @ M @ T_cw @ grasp.T_world_tcp for M in Ms])
+    lift = np.eye(4)
+    lift[2, 3] = cfg.motion.pregrasp_height_m
+    pre = lift @ grasp.T_world_tcp
+    retreat_up = np.eye(4)
+    retreat_up[2, 3] = cfg.motion.retreat_height_m
+    retreat = retreat_up @ Ts_transport[-1]
+    Ts = [pre, grasp.T_world_tcp, grasp.T_world_tcp, *Ts_transport[1:], Ts_transport[-1], retreat]
+    labels = ["pregrasp", "grasp", "close", *["transport"] * (len(Ts_transport) - 1), "release", "retreat"]
+    grip = [GRIPPER_OPEN, GRIPPER_OPEN, GRIPPER_CLOSED, *[GRIPPER_CLOSED] * (len(Ts_transport) - 1),
+            GRIPPER_OPEN, GRIPPER_OPEN]
+    if T_world_park is not None:
+        Ts.append(T_world_park)
+        labels.append("park")
+        grip.append(GRIPPER_OPEN)
+    return GroundedMotion(
+        flow_source="object", grasp=grasp, Ts_world_tcp=np.array(Ts), gripper=np.array(grip),
+        labels=tuple(labels), frame_indices=frames.astype(np.int64), Ts_motion_cam=Ms,
+        switch_record=flow_switch_record(analysis.flow, cfg.switch.theta_max_deg, hand_flow=None),
+    )

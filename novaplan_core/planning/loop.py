@@ -1,0 +1,348 @@
+"""The closed loop of one episode: propose, imagine, score, decide, ground, plan, decide, execute, verify.
+
+Every decision point goes through the ``Supervisor``; every stage is written to
+the episode's append-only event log before the next one starts, and a failure
+anywhere ends the episode with its log intact and an ``error`` event.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.episode import EpisodeLog, new_episode_id
+from novaplan_core.errors import EpisodeAborted, NovaPlanError, UnsafeTrajectory
+from novaplan_core.perception.pointcloud import depth_to_points, transform_points
+from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
+from novaplan_core.perception.scene_state import perceive_blocks
+from novaplan_core.perception.segmentation import colour_of
+from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
+from novaplan_core.planning.images import grid_image
+from novaplan_core.planning.outputs import write_execution_step
+from novaplan_core.planning.rule_planner import FINISH, RulePlanner
+from novaplan_core.planning.scorer import score_rollout
+from novaplan_core.planning.verification import Verdict, verify_step
+from novaplan_core.robot.controller import SimArmController
+from novaplan_core.robot.kinematics import Fr3Kinematics
+from novaplan_core.robot.safety import SafetyReport, check_trajectory
+from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
+from novaplan_core.sim.fr3 import HOME_QPOS
+from novaplan_core.sim.video_model import SimVideoModel
+from novaplan_core.sim.world import SimWorld
+from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
+from novaplan_core.tasks.base import Task
+from novaplan_core.types import Observation, Proposal, Rollout, Score
+
+Listener = Callable[["EpisodeEvent"], None]
+
+
+@dataclass(frozen=True)
+class EpisodeEvent:
+    """What listeners (the console) receive; ``data`` may hold numpy arrays."""
+
+    kind: str
+    step: int
+    data: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """Wall-clock seconds of one step's stages."""
+
+    generate_s: float = 0.0
+    score_s: float = 0.0
+    ground_s: float = 0.0
+    plan_s: float = 0.0
+    execute_s: float = 0.0
+    verify_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Summary of one episode (the headless JSON's per-episode entry)."""
+
+    episode_id: str
+    success: bool
+    steps_completed: int
+    steps_total: int
+    recoveries: int
+    wall_s: float
+    dir: str
+    error: str | None = None
+    timings: tuple[StepTiming, ...] = ()
+
+    def to_json(self) -> dict:
+        return {
+            "episode_id": self.episode_id, "success": self.success, "steps_completed": self.steps_completed,
+            "steps_total": self.steps_total, "recoveries": self.recoveries, "wall_s": round(self.wall_s, 2),
+            "dir": self.dir,
+        }
+
+
+@dataclass
+class _Candidates:
+    rollouts: list[Rollout]
+    analyses: list[RolloutAnalysis | None]
+    scores: list[Score]
+
+
+class EpisodeRunner:
+    """Runs one episode of a task on the simulated world under a supervisor."""
+
+    def __init__(
+        self, world: SimWorld, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
+        runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
+        progress: Callable[[str], None] | None = None,
+    ):
+        self.world = world
+        self.task = task
+        self.supervisor = supervisor
+        self.cfg = cfg
+        self.seed = seed
+        self.listeners = list(listeners)
+        self.progress = progress or (lambda msg: None)
+        self.stop_event = threading.Event()
+        self.kin = Fr3Kinematics(world.model)
+        self.controller = SimArmController(world.scene, world.data, self.kin)
+        self.video = SimVideoModel(world)
+        self.planner = RulePlanner(task.goal)
+        self.episode_id = new_episode_id(task.name, seed)
+        self.log = EpisodeLog(Path(runs_root), self.episode_id)
+        self.timings: list[StepTiming] = []
+
+    # -- plumbing -----------------------------------------------------------------------------
+    def _emit(self, kind: str, step: int, log: dict | None = None, **data) -> None:
+        if log is not None:
+            self.log.event(kind, step, **log)
+        ev = EpisodeEvent(kind, step, data)
+        for cb in list(self.listeners):
+            try:
+                cb(ev)
+            except Exception:  # a viewer must never break the robot loop
+                traceback.print_exc()
+
+    def _decide(self, request: DecisionRequest) -> Decision:
+        self.log.event("decision_pending", request.step, kind_=request.kind, summary=request.summary,
+                       payload=request.payload)
+        decision = request.validate(self.supervisor.decide(request))
+        self.log.event("decision_made", request.step, kind_=request.kind, action=decision.action,
+                       rollout_id=decision.rollout_id, note=decision.note)
+        if decision.action == "abort":
+            raise EpisodeAborted(f"step {request.step}: aborted at {request.kind} ({decision.note or 'no note'})")
+        return decision
+
+    def _check_stop(self) -> None:
+        if self.stop_event.is_set():
+            raise EpisodeAborted("E-STOP")
+
+    # -- stages -------------------------------------------------------------------------------
+    def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int) -> _Candidates:
+        L = self.cfg.planner.rollouts_per_proposal
+        state = self.world.copy_data()
+        rollouts, analyses, scores = [], [], []
+        blocks = perceive_blocks(obs)
+        for i in range(L):
+            self._check_stop()
+            self.progress(f"step {step}: generating rollout {i + 1}/{L}")
+            r = self.video.generate(
+                state, proposal, seed=first_seed + i, num_frames=self.cfg.planner.num_frames,
+                rollout_id=i, fps=self.cfg.planner.fps,
+            )
+            self._emit("rollout_generated", step, None, index=i, total=L)
+            try:
+                a = analyze_rollout(r, obs, self.cfg)
+                err = None
+            except NovaPlanError as exc:
+                a, err = None, str(exc)
+            rollouts.append(r)
+            analyses.append(a)
+            scores.append(score_rollout(r, a, obs, blocks, error=err))
+        return _Candidates(rollouts, analyses, scores)
+
+    def _publish_candidates(self, step: int, cands: _Candidates, proposal: Proposal) -> np.ndarray:
+        flows = [a.flow_image if a is not None else r.frames[0] for r, a in zip(cands.rollouts, cands.analyses)]
+        ids = [r.rollout_id for r in cands.rollouts]
+        grid = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids)
+        shown = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids,
+                           captions=[f"score {s.score:.2f}" for s in cands.scores])
+        self.log.write_image(step, "grid.png", grid)
+        self.log.write_image(step, "grid_scored.png", shown)
+        sd = self.log.step_dir(step)
+        self.log.write_json(sd / "sidecar_truth.json", [r.sidecar for r in cands.rollouts])
+        scores = [s.__dict__ for s in cands.scores]
+        self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.__dict__},
+                   grid_image=shown, flow_images=flows, scores=cands.scores, proposal=proposal)
+        return grid
+
+    def _choose(self, step: int, obs: Observation, proposal: Proposal) -> tuple[Rollout, _Candidates]:
+        first_seed = self.seed * 100_000 + step * 1_000
+        while True:
+            cands = self._imagine(step, obs, proposal, first_seed)
+            self._publish_candidates(step, cands, proposal)
+            ranked = sorted(cands.scores, key=lambda s: -s.score)
+            best = ranked[0]
+            req = DecisionRequest(
+                kind="choose_rollout", step=step,
+                summary=f"step {step}: choose a rollout for '{proposal.action}' (top: ID {best.rollout_id}, "
+                        f"score {best.score:.2f})",
+                default=Decision("approve", rollout_id=best.rollout_id, note="auto: top score")
+                if best.success else Decision("regenerate", note="auto: no candidate passed"),
+                payload={
+                    "rollout_ids": [r.rollout_id for r in cands.rollouts],
+                    "scores": [{"rollout_id": s.rollout_id, "score": s.score, "success": s.success,
+                                "reason": s.reason} for s in cands.scores],
+                    "action": proposal.action,
+                },
+            )
+            decision = self._decide(req)
+            if decision.action == "regenerate":
+                first_seed += self.cfg.planner.rollouts_per_proposal
+                if first_seed - (self.seed * 100_000 + step * 1_000) > 6 * self.cfg.planner.rollouts_per_proposal:
+                    raise EpisodeAborted(f"step {step}: no acceptable rollout after 6 regenerations")
+                continue
+            rid = best.rollout_id if decision.action == "approve" else decision.rollout_id
+            chosen = next(r for r in cands.rollouts if r.rollout_id == rid)
+            return chosen, cands
+
+    def _ground(self, step: int, obs: Observation, proposal: Proposal, chosen: Rollout) -> tuple[RolloutAnalysis, GroundedMotion]:
+        """Re-ground: imagine the chosen rollout again from the live observation, then ground it."""
+        live = self.video.generate(
+            self.world.copy_data(), proposal, seed=chosen.seed, num_frames=self.cfg.planner.num_frames,
+            rollout_id=chosen.rollout_id, fps=self.cfg.planner.fps,
+        )
+        analysis = analyze_rollout(live, obs, self.cfg)
+        blocks = perceive_blocks(obs)
+        target = blocks.get(colour_of(proposal.track_object))
+        if target is None:
+            raise NovaPlanError(f"the {proposal.track_object} is not visible in the live observation")
+        # Prefer the grasp yaw that leaves the wrist (joint 7) mid-range, away from its limits.
+        q_mid = obs.q.copy()
+        q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
+        x_ref = self.kin.fk(q_mid)[:3, 0]
+        grounded = ground_object_flow(analysis, obs, target, self.cfg, x_ref=x_ref,
+                                      T_world_park=self.kin.fk(HOME_QPOS))
+        self.log.write_image(step, "flow.png", analysis.flow_image)
+        pts, uv = depth_to_points(obs.depth, obs.intrinsics, stride=3)
+        self._emit(
+            "grounded", step,
+            {"flow_source": grounded.flow_source, "flow_switch": grounded.switch_record,
+             "depth_calibration": analysis.calibration.__dict__, "object_motion": analysis.flow.record(),
+             "grasp_T_world_tcp": grounded.grasp.T_world_tcp},
+            flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp,
+            points_world=transform_points(obs.T_world_cam, pts), colors=obs.rgb[uv[:, 1], uv[:, 0]],
+        )
+        return analysis, grounded
+
+    def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
+        traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
+        ignore = [f"block_{colour_of(proposal.track_object)}"]
+        if proposal.target_object:
+            ignore.append(f"block_{colour_of(proposal.target_object)}")
+        report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
+                                  base_data=self.world.copy_data())
+        sd = self.log.step_dir(step)
+        np.savez(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
+                 Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
+        write_execution_step(sd / "execution_step", grounded, obs.T_world_cam)
+        self._emit("trajectory_planned", step,
+                   {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
+                   traj=traj, safety=report)
+        return traj, report
+
+    # -- episode ------------------------------------------------------------------------------
+    def run(self) -> EpisodeResult:
+        t0 = time.time()
+        self.world.reset(self.seed, layout=self.task.layout())
+        self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name, goal=self.task.goal,
+                       seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
+        steps_done, recoveries, error, success = 0, 0, None, False
+        max_steps = self.task.steps_total + self.cfg.planner.max_recovery_attempts
+        step = 0
+        try:
+            last_failed = False
+            while step < max_steps:
+                step += 1
+                self._check_stop()
+                obs = self.world.observe()
+                self.log.write_image(step, "start.png", obs.rgb)
+                self._emit("observation", step, {"time_s": obs.time_s, "q": obs.q}, obs=obs)
+                proposal = self.planner.propose(obs)
+                self.log.event("proposal", step, **proposal.__dict__)
+                if proposal.action == FINISH:
+                    step -= 1
+                    break
+                if last_failed:
+                    recoveries += 1
+                timing = {}
+                t = time.time()
+                chosen, cands = self._choose(step, obs, proposal)
+                timing["generate_s"] = time.time() - t
+                self.progress(f"step {step}: grounding rollout {chosen.rollout_id}")
+                t = time.time()
+                analysis, grounded = self._ground(step, obs, proposal, chosen)
+                timing["ground_s"] = time.time() - t
+                t = time.time()
+                traj, report = self._plan_motion(step, obs, proposal, grounded)
+                timing["plan_s"] = time.time() - t
+                req = DecisionRequest(
+                    kind="approve_motion", step=step,
+                    summary=f"step {step}: approve the {traj.duration:.1f} s motion "
+                            f"({'safety check passed' if report.ok else 'SAFETY CHECK FAILED'})",
+                    default=Decision("execute", note="auto: safety check passed") if report.ok
+                    else Decision("abort", note="auto: safety check failed"),
+                    payload={"safety": {"ok": report.ok, "violations": list(report.violations)},
+                             "duration_s": traj.duration},
+                )
+                self._decide(req)
+                if not report.ok:  # nothing unvalidated reaches the robot, whoever approved it
+                    raise UnsafeTrajectory("; ".join(report.violations))
+                self.progress(f"step {step}: executing {traj.duration:.1f} s of motion")
+                t = time.time()
+                result = self.controller.execute(
+                    traj, stop_event=self.stop_event, on_tick=lambda _t: self._emit("tick", step),
+                )
+                timing["execute_s"] = time.time() - t
+                self._emit("executed", step, {"completed": result.completed, "stopped": result.stopped,
+                                              "duration_s": result.duration_s,
+                                              "final_tcp_error_m": result.final_tcp_error_m})
+                self._check_stop()
+                t = time.time()
+                after = self.world.observe()
+                self.log.write_image(step, "after.png", after.rgb)
+                verdict: Verdict = verify_step(after, proposal, analysis, obs)
+                timing["verify_s"] = time.time() - t
+                truth = self.task.steps_succeeded(self.world)
+                self._emit("verified", step, {"success": verdict.success, "reason": verdict.reason,
+                                              "error_m": verdict.error_m, "ground_truth_steps": truth},
+                           success=verdict.success, reason=verdict.reason)
+                self.timings.append(StepTiming(**timing))
+                self.log.event("timing", step, **timing)
+                last_failed = not verdict.success
+                steps_done = truth
+                self._emit("step_done", step, {"success": verdict.success}, success=verdict.success)
+                self.progress(f"step {step}: {'ok' if verdict.success else 'FAILED'} - {verdict.reason}")
+            steps_done = self.task.steps_succeeded(self.world)
+            success = steps_done >= self.task.steps_total
+        except Exception as exc:  # the log survives every failure
+            error = f"{type(exc).__name__}: {exc}"
+            self._emit("error", step, {"message": error, "traceback": traceback.format_exc()}, message=error)
+            steps_done = self.task.steps_succeeded(self.world)
+        wall = time.time() - t0
+        res = EpisodeResult(
+            episode_id=self.episode_id, success=success, steps_completed=steps_done,
+            steps_total=self.task.steps_total, recoveries=recoveries, wall_s=wall, dir=str(self.log.dir),
+            error=error, timings=tuple(self.timings),
+        )
+        self._emit("episode_done", step, {**res.to_json(), "error": error}, success=success, steps_completed=steps_done)
+        self.log.write_json(self.log.dir / "closed_loop_summary.json", {**res.to_json(), "error": error,
+                            "task": self.task.name, "goal": self.task.goal, "seed": self.seed,
+                            "timings": [t.__dict__ for t in self.timings]})
+        self.log.close()
+        return res

@@ -1,0 +1,83 @@
+"""Offline planner (greedy, h = 1): proposes the next sub-goal from the goal text and the camera.
+
+It reads the stacking order from the goal (colour words, bottom first), perceives
+which blocks already stand on which (colour masks + depth, never simulator
+state), and proposes the next placement, worded as the paper words its actions.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from novaplan_core.errors import PerceptionError
+from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
+from novaplan_core.perception.segmentation import HSV_RANGES
+from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.types import Observation, Proposal
+
+FINISH = "FINISH: Hold position"
+STACK_XY_TOL_M = 0.025
+"""Perceived blocks this close in xy may be stacked, metres."""
+STACK_Z_TOL_M = 0.015
+"""... when their tops differ by one block height within this, metres."""
+
+
+def stacking_order(goal: str) -> list[str]:
+    """Colours in the order the goal names them (bottom first)."""
+    words = re.findall(r"[a-z]+", goal.lower())
+    order: list[str] = []
+    for w in words:
+        if w in HSV_RANGES and w not in order:
+            order.append(w)
+    return order
+
+
+def perceived_on(upper: PerceivedObject, lower: PerceivedObject) -> bool:
+    """The camera sees ``upper`` standing on ``lower``."""
+    dxy = np.linalg.norm(upper.centroid[:2] - lower.centroid[:2])
+    dz = upper.top_z - lower.top_z
+    return bool(dxy < STACK_XY_TOL_M and abs(dz - BLOCK_SIZE) < STACK_Z_TOL_M)
+
+
+def stack_height(order: list[str], blocks: dict[str, PerceivedObject]) -> int:
+    """How many of the goal's placements the camera sees done, counted from the bottom."""
+    n = 0
+    for lower, upper in zip(order[:-1], order[1:]):
+        if lower not in blocks or upper not in blocks or not perceived_on(blocks[upper], blocks[lower]):
+            break
+        n += 1
+    return n
+
+
+def action_text(obj: str, target: str) -> str:
+    return (
+        f"Reach to the {obj} block, grasp it from the top, lift it, move it above the {target} block, "
+        f"center it, and lower until seated."
+    )
+
+
+class RulePlanner:
+    """Greedy next-step proposer for stacking goals."""
+
+    def __init__(self, goal: str):
+        self.goal = goal
+        self.order = stacking_order(goal)
+        if len(self.order) < 2:
+            raise PerceptionError(f"goal {goal!r} names fewer than two block colours; cannot plan a stack")
+
+    def propose(self, obs: Observation) -> Proposal:
+        """The next placement, or the FINISH action when the tower stands."""
+        blocks = perceive_blocks(obs)
+        done = stack_height(self.order, blocks)
+        if done >= len(self.order) - 1:
+            return Proposal(action=FINISH, track_object="none", reasoning="every placement is seen done")
+        lower, upper = self.order[done], self.order[done + 1]
+        missing = [c for c in (lower, upper) if c not in blocks]
+        if missing:
+            raise PerceptionError(f"cannot see the {' and '.join(missing)} block(s) needed for the next placement")
+        return Proposal(
+            action=action_text(upper, lower), track_object=f"{upper} block", target_object=f"{lower} block",
+            reasoning=f"{done} of {len(self.order) - 1} placements done; next: {upper} onto {lower}",
+        )

@@ -1,0 +1,90 @@
+"""Offscreen RGB-D rendering of the front camera, one GL pass per frame.
+
+MuJoCo's ``Renderer`` reads colour and depth in two separate render passes; on a
+software GL (llvmpipe) that doubles the cost of every video frame, so this class
+renders once and reads both buffers. Shadows and anti-aliasing are off.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+ExtraGeoms = Callable[[mujoco.MjvScene], None]
+"""Callback that appends user geoms (e.g. the simulated hand) to the scene before drawing."""
+
+_GL_LOCK = threading.Lock()
+
+
+class RGBDCamera:
+    """Renders (rgb uint8 (H, W, 3), depth float32 metres (H, W)) from a named camera."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str | int, width: int, height: int, max_geom: int = 2000):
+        self._model = model
+        self._width = width
+        self._height = height
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = (
+            camera if isinstance(camera, int)
+            else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        )
+        self._option = mujoco.MjvOption()
+        self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        with _GL_LOCK:
+            self._gl = mujoco.GLContext(width, height)
+            self._gl.make_current()
+            self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._rgb = np.empty((height, width, 3), dtype=np.uint8)
+        self._zbuf = np.empty((height, width), dtype=np.float32)
+        extent = model.stat.extent
+        near = np.float32(model.vis.map.znear * extent)
+        far = np.float32(model.vis.map.zfar * extent)
+        # Window depth z in [0, 1] (standard, not reversed, in this offscreen context)
+        # maps to metric depth as near * far / (far - z (far - near)).
+        self._near = float(near)
+        self._far = float(far)
+
+    def render(self, data: mujoco.MjData, extra: ExtraGeoms | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Draw ``data`` (kinematics must be current) and return (rgb, depth).
+
+        Depth is metres along the optical axis; pixels that see nothing are 0.
+        """
+        with _GL_LOCK:
+            self._gl.make_current()
+            mujoco.mjv_updateScene(
+                self._model, data, self._option, None, self._camera,
+                mujoco.mjtCatBit.mjCAT_ALL, self._scene,
+            )
+            if extra is not None:
+                extra(self._scene)
+            mujoco.mjr_render(self._rect, self._scene, self._context)
+            mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._context)
+            rgb = np.flipud(self._rgb).copy()
+            z = np.flipud(self._zbuf).astype(np.float64)
+        depth = self._near * self._far / (self._far - z * (self._far - self._near))
+        depth[~np.isfinite(depth) | (depth >= 0.99 * self._far) | (depth <= 0)] = 0.0
+        return rgb, depth.astype(np.float32)
+
+    def close(self) -> None:
+        with _GL_LOCK:
+            if self._context is not None:
+                self._gl.make_current()
+                self._context.free()
+                self._context = None
+            if self._gl is not None:
+                self._gl.free()
+                self._gl = None
+
+    def __del__(self) -> None:  # best effort; GL may already be gone at exit
+        try:
+            self.close()
+        except Exception:
+            pass

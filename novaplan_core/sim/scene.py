@@ -1,0 +1,288 @@
+"""The simulated tabletop: FR3 + parallel-jaw gripper, table, front RGB-D camera, blocks.
+
+Built with ``mujoco.MjSpec``. World frame = robot base frame; the table top is
+z = 0. The front camera imitates a RealSense D455 colour stream at 640x480 with
+aligned metric depth (pinhole, square pixels, principal point at the centre).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS, JOINT_TORQUE_LIMITS, load_fr3_spec
+
+IMAGE_WIDTH = 640
+"""Camera image width, pixels."""
+IMAGE_HEIGHT = 480
+"""Camera image height, pixels."""
+CAMERA_FY = 386.0
+"""Focal length of the simulated D455 colour camera at 640x480, pixels (fx = fy)."""
+CAMERA_POS = np.array([1.05, 0.0, 0.55])
+"""Front camera position in the world (robot base) frame, metres."""
+CAMERA_LOOKAT = np.array([0.42, 0.0, 0.0])
+"""Point the front camera looks at, world frame, metres."""
+
+BLOCK_SIZE = 0.0508
+"""Edge of a 2-inch block, metres."""
+BLOCK_MASS = 0.06
+"""Mass of one block, kilograms."""
+BLOCK_COLORS: dict[str, tuple[float, float, float]] = {
+    "red": (0.85, 0.10, 0.10),
+    "blue": (0.10, 0.25, 0.85),
+    "green": (0.10, 0.65, 0.20),
+    "yellow": (0.95, 0.82, 0.08),
+}
+"""Block colours (linear RGB in [0, 1]), chosen far apart in hue and away from skin."""
+
+GRIPPER_STROKE = 0.085
+"""Robotiq 2F-85 stroke: distance between the pads when fully open, metres."""
+GRIPPER_TCP_OFFSET = 0.13
+"""Flange (attachment_site) to TCP (midpoint between the pad centres) along +Z, metres."""
+GRIPPER_FORCE = 60.0
+"""Maximum closing force per finger, newtons."""
+
+CONTACT_SOLREF = (0.004, 1.0)
+"""solref (time constant s, damping ratio) on pads and objects: stiff enough to hold a block."""
+TIMESTEP = 0.002
+"""Physics timestep, seconds."""
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics; u = fx X/Z + cx, v = fy Y/Z + cy (OpenCV, pixel centres at integers)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def as_list(self) -> list[float]:
+        """[fx, fy, cx, cy], the reference services' order."""
+        return [self.fx, self.fy, self.cx, self.cy]
+
+
+def default_intrinsics() -> CameraIntrinsics:
+    """Intrinsics of the simulated front camera."""
+    return CameraIntrinsics(
+        fx=CAMERA_FY, fy=CAMERA_FY, cx=(IMAGE_WIDTH - 1) / 2.0, cy=(IMAGE_HEIGHT - 1) / 2.0,
+        width=IMAGE_WIDTH, height=IMAGE_HEIGHT,
+    )
+
+
+def camera_pose() -> np.ndarray:
+    """T_world_cam (4, 4): OpenCV camera (x right, y down, z forward) to world."""
+    z = CAMERA_LOOKAT - CAMERA_POS
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = CAMERA_POS
+    return T
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """What a built scene contains."""
+
+    robot_source: str
+    """"menagerie" or "builtin"."""
+    block_names: tuple[str, ...]
+    """Body names of the blocks, e.g. "block_red"."""
+    arm_joints: tuple[str, ...] = ARM_JOINTS
+    finger_joints: tuple[str, str] = ("finger_left", "finger_right")
+
+
+def _add_gripper(spec: mujoco.MjSpec) -> None:
+    """Parallel-jaw gripper at attachment_site: +Z approach, X closing (GraspGen convention)."""
+    link7 = spec.body("fr3_link7")
+    site = spec.site("attachment_site")
+    grip = link7.add_body(name="gripper", pos=list(site.pos), quat=list(site.quat))
+    dark = [0.15, 0.15, 0.15, 1.0]
+    grip.add_geom(
+        name="gripper_coupling", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.038, 0.02, 0],
+        pos=[0, 0, 0.02], rgba=dark, mass=0.15,
+    )
+    grip.add_geom(
+        name="gripper_housing", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.025, 0.025],
+        pos=[0, 0, 0.065], rgba=dark, mass=0.6,
+    )
+    grip.add_site(name="tcp", pos=[0, 0, GRIPPER_TCP_OFFSET], size=[0.004, 0, 0], rgba=[1, 0, 1, 0.5])
+    half_stroke = GRIPPER_STROKE / 2.0
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        finger = grip.add_body(name=f"finger_{side}_body", pos=[0, 0, 0.09])
+        finger.add_joint(
+            name=f"finger_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[sign, 0, 0],
+            range=[0.0, half_stroke], damping=5.0, armature=0.01,
+        )
+        # Pad inner face sits at x = sign * q, so q is the half opening.
+        finger.add_geom(
+            name=f"pad_{side}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.004, 0.011, 0.022],
+            pos=[sign * 0.004, 0, GRIPPER_TCP_OFFSET - 0.09], rgba=[0.3, 0.3, 0.3, 1],
+            friction=[1.5, 0.02, 0.002], solref=list(CONTACT_SOLREF), condim=4, mass=0.05,
+            priority=1,
+        )
+        finger.add_geom(
+            name=f"finger_{side}_link", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.006, 0.012, 0.02],
+            pos=[sign * 0.012, 0, 0.0], rgba=dark, mass=0.05,
+        )
+        spec.add_actuator(
+            name=f"finger_{side}", target=f"finger_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT,
+            gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[2000.0] + [0] * 9,
+            biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0, -2000.0, -60.0] + [0] * 7,
+            ctrlrange=[0.0, half_stroke], ctrllimited=True,
+            forcerange=[-GRIPPER_FORCE, GRIPPER_FORCE], forcelimited=True,
+        )
+
+
+def _arm_to_torque_motors(spec: mujoco.MjSpec) -> None:
+    """Replace the arm's position servos with torque motors for our impedance controller."""
+    for act in list(spec.actuators):
+        spec.delete(act)
+    for name, tau in zip(ARM_JOINTS, JOINT_TORQUE_LIMITS):
+        spec.add_actuator(
+            name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+            gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[1.0] + [0] * 9,
+            biastype=mujoco.mjtBias.mjBIAS_NONE, ctrlrange=[-tau, tau], ctrllimited=True,
+        )
+
+
+def _add_environment(spec: mujoco.MjSpec, block_colors: dict[str, tuple[float, float, float]]) -> tuple[str, ...]:
+    spec.option.timestep = TIMESTEP
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.visual.global_.offwidth = IMAGE_WIDTH
+    spec.visual.global_.offheight = IMAGE_HEIGHT
+    spec.visual.quality.shadowsize = 0
+    spec.visual.quality.offsamples = 0
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.55, 0.55, 0.55]
+    spec.visual.headlight.specular = [0.0, 0.0, 0.0]
+    wb = spec.worldbody
+    wb.add_light(name="top", pos=[0.5, 0.0, 2.0], dir=[0, 0, -1], diffuse=[0.5, 0.5, 0.5], castshadow=False)
+    wb.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4, 4, 0.1], pos=[0, 0, -0.75],
+        rgba=[0.35, 0.37, 0.40, 1], contype=0, conaffinity=0,
+    )
+    wb.add_geom(
+        name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.75, 0.8, 0.02], pos=[0.45, 0.0, -0.02],
+        rgba=[0.62, 0.60, 0.57, 1], friction=[0.8, 0.01, 0.001],
+    )
+    T = camera_pose()
+    # MuJoCo cameras look along -z with y up: flip the OpenCV y and z axes.
+    R_mj = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R_mj.reshape(-1))
+    fovy = math.degrees(2.0 * math.atan((IMAGE_HEIGHT / 2.0) / CAMERA_FY))
+    wb.add_camera(name="front", pos=list(CAMERA_POS), quat=list(quat), fovy=fovy)
+    names = []
+    half = BLOCK_SIZE / 2.0
+    for i, (color, rgb) in enumerate(block_colors.items()):
+        body = wb.add_body(name=f"block_{color}", pos=[0.45, -0.2 + 0.13 * i, half])
+        body.add_freejoint(name=f"block_{color}_free")
+        # Speckled faces (like wood grain or print) give point trackers texture to lock on.
+        spec.add_texture(
+            name=f"tex_{color}", type=mujoco.mjtTexture.mjTEXTURE_CUBE, builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT,
+            mark=mujoco.mjtMark.mjMARK_RANDOM, random=0.25, width=16, height=16,
+            rgb1=list(rgb), rgb2=list(rgb), markrgb=[0.55 * c for c in rgb],
+        )
+        spec.add_material(name=f"mat_{color}", textures=["", f"tex_{color}"] + [""] * 8)
+        body.add_geom(
+            name=f"block_{color}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[half] * 3,
+            material=f"mat_{color}", mass=BLOCK_MASS, friction=[1.0, 0.02, 0.002],
+            solref=list(CONTACT_SOLREF), condim=4,
+        )
+        names.append(body.name)
+    return tuple(names)
+
+
+def build_scene_spec(block_colors: dict[str, tuple[float, float, float]] | None = None) -> tuple[mujoco.MjSpec, SceneInfo]:
+    """Build the full tabletop spec (not compiled)."""
+    spec, source = load_fr3_spec()
+    _arm_to_torque_motors(spec)
+    _add_gripper(spec)
+    names = _add_environment(spec, dict(block_colors or BLOCK_COLORS))
+    for key in list(spec.keys):  # menagerie's keyframe no longer matches the qpos size
+        spec.delete(key)
+    return spec, SceneInfo(robot_source=source, block_names=names)
+
+
+@dataclass
+class SceneModel:
+    """A compiled scene plus the indices the rest of the code needs."""
+
+    model: mujoco.MjModel
+    info: SceneInfo
+    arm_qpos_adr: np.ndarray
+    arm_dof_adr: np.ndarray
+    finger_qpos_adr: np.ndarray
+    arm_actuators: np.ndarray
+    finger_actuators: np.ndarray
+    block_body_ids: dict[str, int]
+    block_qpos_adr: dict[str, int]
+    camera_id: int
+    tcp_site_id: int
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return default_intrinsics()
+
+    @property
+    def T_world_cam(self) -> np.ndarray:
+        return camera_pose()
+
+
+def compile_scene(block_colors: dict[str, tuple[float, float, float]] | None = None) -> SceneModel:
+    """Build and compile the tabletop; returns the model with its index tables."""
+    spec, info = build_scene_spec(block_colors)
+    model = spec.compile()
+    jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in info.arm_joints]
+    fid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in info.finger_joints]
+    blocks = {n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in info.block_names}
+    return SceneModel(
+        model=model,
+        info=info,
+        arm_qpos_adr=np.array([model.jnt_qposadr[j] for j in jid]),
+        arm_dof_adr=np.array([model.jnt_dofadr[j] for j in jid]),
+        finger_qpos_adr=np.array([model.jnt_qposadr[j] for j in fid]),
+        arm_actuators=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in info.arm_joints]),
+        finger_actuators=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in info.finger_joints]),
+        block_body_ids=blocks,
+        block_qpos_adr={
+            n: int(model.jnt_qposadr[model.body_jntadr[b]]) for n, b in blocks.items()
+        },
+        camera_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "front"),
+        tcp_site_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tcp"),
+    )
+
+
+def reset_data(scene: SceneModel, data: mujoco.MjData, block_positions: dict[str, np.ndarray] | None = None) -> None:
+    """Put the arm at home with the gripper open and the blocks at the given xy (on the table)."""
+    mujoco.mj_resetData(scene.model, data)
+    data.qpos[scene.arm_qpos_adr] = HOME_QPOS
+    data.qpos[scene.finger_qpos_adr] = GRIPPER_STROKE / 2.0
+    data.ctrl[scene.finger_actuators] = GRIPPER_STROKE / 2.0
+    for name, pos in (block_positions or {}).items():
+        adr = scene.block_qpos_adr[name]
+        data.qpos[adr:adr + 3] = pos
+        data.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
+    mujoco.mj_forward(scene.model, data)
+
+
+__all__ = [
+    "BLOCK_COLORS", "BLOCK_SIZE", "CameraIntrinsics", "SceneInfo", "SceneModel",
+    "build_scene_spec", "camera_pose", "compile_scene", "default_intrinsics", "reset_data",
+]

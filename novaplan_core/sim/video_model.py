@@ -1,0 +1,241 @@
+"""Simulated video model: renders a human hand performing an action in the scene.
+
+This stands in for an image-to-video model (Wan, Veo). Given the current scene
+state and an action, it scripts a plausible human-hand motion (reach, grasp,
+carry, release, leave), moves the object with the hand kinematically in a copy
+of the scene and renders every frame from the front camera. Like a monocular
+depth model, the depth it returns is right only up to an unknown affine map:
+``D_true = s * D_gen + t``. Seeds vary the motion (timing, lift height, arc,
+placement error, hand size) and, at a small rate, draw a flawed rollout.
+
+Ground truth (object poses per frame, affine depth parameters, flaw labels) goes
+to ``Rollout.sidecar``, which the pipeline never reads; tests and benchmarks do.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from novaplan_core.errors import ConfigError
+from novaplan_core.sim.hand import HandState, add_hand_to_scene, hand_joints_local, FINGERTIP_IDS
+from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE
+from novaplan_core.sim.world import SimWorld
+from novaplan_core.types import Proposal, Rollout
+
+_COLOR_RE = re.compile(r"\b(" + "|".join(BLOCK_COLORS) + r")\b", re.IGNORECASE)
+
+
+def parse_pick_place(action: str, track_object: str) -> tuple[str, str | None]:
+    """(object colour, target colour or None) from an action text like the paper's."""
+    obj = _COLOR_RE.search(track_object)
+    if obj is None:
+        raise ConfigError(f"track_object {track_object!r} names no known block; known colours: {list(BLOCK_COLORS)}")
+    colours = [m.group(1).lower() for m in _COLOR_RE.finditer(action)]
+    targets = [c for c in colours if c != obj.group(1).lower()]
+    return obj.group(1).lower(), (targets[0] if targets else None)
+
+
+@dataclass(frozen=True)
+class FlawRates:
+    """Per-rollout probabilities of a flawed imagination (the rest are clean)."""
+
+    wrong_placement: float = 0.10
+    """The object ends 4-8 cm away from the intended place."""
+    incomplete: float = 0.07
+    """The hand stops half way and sets the object down on the table."""
+    no_motion: float = 0.05
+    """The hand reaches and leaves; the object never moves."""
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def _interp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    return a + (b - a) * float(_min_jerk(np.array(s)))
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+class SimVideoModel:
+    """Image(+state)-and-text to video, simulated. Thread-compatible: one render at a time."""
+
+    name = "sim"
+
+    def __init__(self, world: SimWorld, flaw_rates: FlawRates | None = None):
+        self.world = world
+        self.flaws = flaw_rates or FlawRates()
+        self._data = mujoco.MjData(world.model)
+        # Grasp frame: the hand closes around a point between thumb and finger tips.
+        closed = hand_joints_local(1.0)
+        tips = closed[[FINGERTIP_IDS["thumb"], FINGERTIP_IDS["index"], FINGERTIP_IDS["middle"]]]
+        self._grasp_local = tips.mean(axis=0)
+
+    def _hand_pose_for(self, grasp_point: np.ndarray, scale: float) -> np.ndarray:
+        """T_world_hand with palm down, fingers toward -y, grasp point at ``grasp_point``."""
+        # columns: hand x -> world -y, hand y -> world -x, hand z -> world -z
+        R = np.stack([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = grasp_point - R @ (self._grasp_local * scale)
+        return T
+
+    def generate(
+        self,
+        state: mujoco.MjData,
+        proposal: Proposal,
+        seed: int,
+        *,
+        num_frames: int = 41,
+        rollout_id: int = 0,
+        fps: int = 16,
+    ) -> Rollout:
+        """Imagine one rollout of a pick-and-place action from the scene state ``state``."""
+        if num_frames < 8:
+            raise ConfigError(f"num_frames={num_frames} is too short; need >= 8 (the paper uses 41)")
+        obj, target = parse_pick_place(proposal.action, proposal.track_object)
+        rng = np.random.default_rng(seed)
+        scene = self.world.scene
+        body = f"block_{obj}"
+        if body not in scene.block_qpos_adr:
+            raise ConfigError(f"object {obj!r} is not in the scene; blocks: {list(scene.block_qpos_adr)}")
+        d = self._data
+        d.qpos[:] = state.qpos
+        d.qvel[:] = 0
+        mujoco.mj_forward(self.world.model, d)
+        adr = scene.block_qpos_adr[body]
+        p_start = d.qpos[adr:adr + 3].copy()
+        q_start = d.qpos[adr + 3:adr + 7].copy()
+        yaw0 = 2.0 * np.arctan2(q_start[3], q_start[0])
+        if target is not None:
+            tadr = scene.block_qpos_adr[f"block_{target}"]
+            p_goal = d.qpos[tadr:tadr + 3] + np.array([0.0, 0.0, BLOCK_SIZE])
+            t_q = d.qpos[tadr + 3:tadr + 7]
+            yaw_goal = 2.0 * np.arctan2(t_q[3], t_q[0]) + rng.normal(0.0, np.radians(3))
+        else:
+            p_goal = p_start + np.array([0.0, 0.0, 0.0])
+            yaw_goal = yaw0
+
+        flaw = None
+        u = rng.uniform()
+        if u < self.flaws.wrong_placement:
+            flaw = "wrong_placement"
+            ang = rng.uniform(0, 2 * np.pi)
+            p_goal = np.array([*(p_goal[:2] + rng.uniform(0.04, 0.08) * np.array([np.cos(ang), np.sin(ang)])), BLOCK_SIZE / 2])
+        elif u < self.flaws.wrong_placement + self.flaws.incomplete:
+            flaw = "incomplete"
+            p_goal = np.array([*(0.5 * (p_start[:2] + p_goal[:2])), BLOCK_SIZE / 2])
+        elif u < self.flaws.wrong_placement + self.flaws.incomplete + self.flaws.no_motion:
+            flaw = "no_motion"
+        if flaw != "wrong_placement":
+            p_goal = p_goal + np.array([*rng.normal(0.0, 0.003, 2), 0.0])
+
+        T = num_frames
+        f = T / 41.0
+        t_reach = int(round((8 + rng.integers(-1, 2)) * f))
+        t_grasp = t_reach + max(2, int(round(2 * f)))
+        t_place = int(round((31 + rng.integers(-2, 2)) * f))
+        t_release = min(T - 3, t_place + max(2, int(round(2 * f))))
+        lift = rng.uniform(0.06, 0.11)
+        bulge = rng.normal(0.0, 0.02)
+        scale = rng.uniform(0.85, 0.97)
+        yaw_goal_eff = yaw_goal if flaw is None else yaw0 + rng.normal(0, np.radians(10))
+
+        hand_start = p_start + np.array([0.05, 0.45, 0.45])
+        hand_exit = p_goal + np.array([0.05, 0.45, 0.45])
+        carry_top = max(p_start[2], p_goal[2]) + lift
+        lateral = np.cross([0.0, 0.0, 1.0], np.append(p_goal[:2] - p_start[:2], 0.0))
+        if np.linalg.norm(lateral) > 1e-6:
+            lateral /= np.linalg.norm(lateral)
+
+        obj_pos = np.zeros((T, 3))
+        obj_yaw = np.zeros(T)
+        grasp_pts = np.zeros((T, 3))
+        grips = np.zeros(T)
+        visible = np.ones(T, dtype=bool)
+        visible[0] = False  # the first frame is the observation itself
+        for k in range(T):
+            if k <= t_grasp or flaw == "no_motion":
+                p, yaw = p_start, yaw0
+            elif k <= t_place:
+                # One smooth transport: min-jerk progress along the line, an arch on top.
+                m = float(_min_jerk(np.array((k - t_grasp) / max(1, t_place - t_grasp))))
+                p = p_start + (p_goal - p_start) * m
+                p = p + np.array([0.0, 0.0, (carry_top - max(p_start[2], p_goal[2]) + abs(p_goal[2] - p_start[2]))
+                                  * np.sqrt(max(0.0, np.sin(np.pi * m)))])
+                p = p + bulge * np.sin(np.pi * m) * lateral
+                yaw = yaw0 + (yaw_goal_eff - yaw0) * m
+            else:
+                p, yaw = p_goal, yaw_goal_eff
+            obj_pos[k], obj_yaw[k] = p, yaw
+            grasp_c = p + np.array([0.0, 0.0, 0.018])  # fingertips on the upper half: less occlusion
+            if k <= t_reach:
+                s = k / max(1, t_reach)
+                above = grasp_c + np.array([0.0, 0.0, 0.09])
+                if s < 0.7:
+                    g = _interp(hand_start, above, s / 0.7)
+                else:
+                    g = _interp(above, grasp_c, (s - 0.7) / 0.3)
+                grip = 0.15
+            elif k <= t_grasp:
+                g, grip = grasp_c, 0.15 + 0.85 * (k - t_reach) / max(1, t_grasp - t_reach)
+            elif k <= t_place:
+                g, grip = grasp_c, 1.0
+            elif k <= t_release:
+                g, grip = grasp_c, 1.0 - 0.85 * (k - t_place) / max(1, t_release - t_place)
+            else:
+                s = (k - t_release) / max(1, T - 1 - t_release)
+                g = _interp(grasp_c + np.array([0, 0, 0.0]), hand_exit, s)
+                grip = 0.15
+            if flaw == "no_motion" and t_grasp < k:
+                s = (k - t_grasp) / max(1, T - 1 - t_grasp)
+                g, grip = _interp(grasp_c, hand_exit, s), 0.15
+            grasp_pts[k], grips[k] = g, grip
+
+        frames = np.zeros((T, *self._shape(), 3), dtype=np.uint8)
+        depth_true = np.zeros((T, *self._shape()), dtype=np.float32)
+        hands: list[np.ndarray | None] = []
+        for k in range(T):
+            d.qpos[adr:adr + 3] = obj_pos[k]
+            d.qpos[adr + 3:adr + 7] = _yaw_quat(obj_yaw[k])
+            mujoco.mj_kinematics(self.world.model, d)
+            mujoco.mj_camlight(self.world.model, d)
+            if visible[k]:
+                hs = HandState(self._hand_pose_for(grasp_pts[k], scale), grips[k], scale)
+                joints = hs.joints_world()
+                hands.append(joints)
+                frames[k], depth_true[k] = self.world.render(d, lambda sc, j=joints: add_hand_to_scene(sc, j, scale))
+            else:
+                hands.append(None)
+                frames[k], depth_true[k] = self.world.render(d)
+
+        s_aff = rng.uniform(0.6, 1.6)
+        t_aff = rng.uniform(-0.2, 0.2)
+        far = np.where(depth_true > 0, depth_true, 8.0)
+        depth_gen = (far - t_aff) / s_aff + rng.normal(0.0, 0.001, far.shape)
+        sidecar = {
+            "object": obj,
+            "target": target,
+            "flaw": flaw,
+            "depth_affine": {"s": float(s_aff), "t": float(t_aff)},
+            "object_positions_world": obj_pos.tolist(),
+            "object_yaw_rad": obj_yaw.tolist(),
+            "hand_scale": float(scale),
+            "frames": {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release},
+            "hand_joints_world": [None if h is None else h.tolist() for h in hands],
+        }
+        return Rollout(
+            rollout_id=rollout_id, proposal=proposal, seed=seed, frames=frames,
+            depth=depth_gen.astype(np.float32), fps=fps, backend=self.name, sidecar=sidecar,
+        )
+
+    def _shape(self) -> tuple[int, int]:
+        i = self.world.scene.intrinsics
+        return (i.height, i.width)

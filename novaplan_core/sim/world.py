@@ -1,0 +1,106 @@
+"""The live simulated world: one scene, its physics state and its front camera."""
+
+from __future__ import annotations
+
+import threading
+
+import mujoco
+import numpy as np
+
+from novaplan_core.sim.render import ExtraGeoms, RGBDCamera
+from novaplan_core.sim.scene import (
+    BLOCK_SIZE,
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    SceneModel,
+    compile_scene,
+    reset_data,
+)
+from novaplan_core.types import Observation
+
+WORKSPACE_XY = ((0.35, 0.62), (-0.25, 0.25))
+"""Region of the table where blocks are laid out, ((x_min, x_max), (y_min, y_max)), metres."""
+
+
+def random_block_layout(names: tuple[str, ...], rng: np.random.Generator, min_gap: float = 0.10) -> dict[str, np.ndarray]:
+    """Non-overlapping block centres on the table (world frame, metres)."""
+    (x0, x1), (y0, y1) = WORKSPACE_XY
+    placed: dict[str, np.ndarray] = {}
+    for name in names:
+        for _ in range(1000):
+            p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), BLOCK_SIZE / 2.0])
+            if all(np.linalg.norm(p[:2] - q[:2]) >= min_gap for q in placed.values()):
+                placed[name] = p
+                break
+        else:
+            raise RuntimeError(f"could not place {name} with gap {min_gap} m in {WORKSPACE_XY}")
+    return placed
+
+
+class SimWorld:
+    """Owns the MuJoCo model and data of the running episode.
+
+    ``lock`` guards ``data``: the physics thread holds it while stepping, viewers
+    take it briefly to copy poses.
+    """
+
+    def __init__(self, seed: int = 0, scene: SceneModel | None = None):
+        self.scene = scene or compile_scene()
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.lock = threading.RLock()
+        self.rng = np.random.default_rng(seed)
+        self._camera: RGBDCamera | None = None
+        self.reset(seed)
+
+    @property
+    def camera(self) -> RGBDCamera:
+        if self._camera is None:
+            self._camera = RGBDCamera(self.model, self.scene.camera_id, IMAGE_WIDTH, IMAGE_HEIGHT)
+        return self._camera
+
+    def reset(self, seed: int, layout: dict[str, np.ndarray] | None = None) -> None:
+        """Home the arm and lay the blocks out (randomly from ``seed`` unless given)."""
+        rng = np.random.default_rng(seed)
+        with self.lock:
+            reset_data(self.scene, self.data, layout or random_block_layout(self.scene.info.block_names, rng))
+            # Let contacts settle so the first observation is at rest.
+            for _ in range(50):
+                mujoco.mj_step(self.model, self.data)
+
+    def render(self, data: mujoco.MjData | None = None, extra: ExtraGeoms | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """RGB-D from the front camera for ``data`` (default: the live state)."""
+        d = data if data is not None else self.data
+        with self.lock:
+            return self.camera.render(d, extra)
+
+    def observe(self) -> Observation:
+        """A fresh RGB-D observation with the robot state."""
+        with self.lock:
+            rgb, depth = self.camera.render(self.data)
+            q = self.data.qpos[self.scene.arm_qpos_adr].copy()
+            grip = float(self.data.qpos[self.scene.finger_qpos_adr].mean())
+            t = float(self.data.time)
+        return Observation(
+            rgb=rgb, depth=depth, intrinsics=self.scene.intrinsics, T_world_cam=self.scene.T_world_cam,
+            q=q, gripper=grip, time_s=t,
+        )
+
+    def block_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth (position (3,), quat wxyz (4,)) of a block. Never used for decisions."""
+        if name not in self.scene.block_qpos_adr:
+            raise KeyError(f"unknown block {name!r}; known: {sorted(self.scene.block_qpos_adr)}")
+        adr = self.scene.block_qpos_adr[name]
+        with self.lock:
+            return self.data.qpos[adr:adr + 3].copy(), self.data.qpos[adr + 3:adr + 7].copy()
+
+    def copy_data(self) -> mujoco.MjData:
+        """A snapshot of the live state (for imagination and collision checks)."""
+        d = mujoco.MjData(self.model)
+        with self.lock:
+            d.qpos[:] = self.data.qpos
+            d.qvel[:] = 0
+            d.ctrl[:] = self.data.ctrl
+            d.time = self.data.time
+        mujoco.mj_forward(self.model, d)
+        return d

@@ -1,0 +1,20 @@
+"""Tasks of the simulated suite: goal text, initial layouts, ground-truth success."""
+
+from __future__ import annotations
+
+from novaplan_core.errors import ConfigError
+from novaplan_core.tasks.base import Task
+from novaplan_core.tasks.block_stacking import BlockStacking
+
+TASKS: dict[str, type[Task]] = {"block_stacking": BlockStacking}
+"""Task name -> class."""
+
+
+def make_task(name: str, seed: int) -> Task:
+    """Build a task by name; raises ConfigError naming the known tasks."""
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; known tasks: {sorted(TASKS)}")
+    return TASKS[name](seed)
+
+
+__all__ = ["TASKS", "Task", "make_task"]

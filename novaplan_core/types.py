@@ -1,0 +1,74 @@
+"""Values passed between the stages of one step (frozen dataclasses)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from novaplan_core.sim.scene import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One RGB-D frame from the fixed camera plus the robot state."""
+
+    rgb: np.ndarray
+    """(H, W, 3) uint8, RGB."""
+    depth: np.ndarray
+    """(H, W) float32, metres along the optical axis; 0 where invalid."""
+    intrinsics: CameraIntrinsics
+    T_world_cam: np.ndarray
+    """(4, 4) OpenCV camera frame to world (robot base) frame."""
+    q: np.ndarray
+    """(7,) arm joint positions, radians."""
+    gripper: float
+    """Gripper half-opening, metres."""
+    time_s: float = 0.0
+    """Simulation (or wall) time of capture, seconds."""
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A sub-goal proposed by the planner."""
+
+    action: str
+    """Action text, worded as the paper words them (also the video prompt's core)."""
+    track_object: str
+    """Name of the object whose motion grounds the action, e.g. "blue block"."""
+    reasoning: str = ""
+    target_object: str | None = None
+    """The object the tracked one is placed on or in, if any."""
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One imagined video of a proposal."""
+
+    rollout_id: int
+    """Zero-based candidate id (the grid label)."""
+    proposal: Proposal
+    seed: int
+    frames: np.ndarray
+    """(T, H, W, 3) uint8 RGB."""
+    depth: np.ndarray
+    """(T, H, W) float32 generated depth: relative, unknown affine scale/shift."""
+    fps: int = 16
+    backend: str = "sim"
+    sidecar: dict | None = field(default=None, repr=False, compare=False)
+    """Simulator ground truth (flaw labels, true poses). The pipeline never reads it."""
+
+
+@dataclass(frozen=True)
+class Score:
+    """A rollout's score under the paper's hierarchical rubric."""
+
+    rollout_id: int
+    score: float
+    """In [0, 1]."""
+    success: bool
+    """True exactly when score >= 0.3."""
+    reason: str
+    failed_check: str | None = None
+    """"target", "physics", "motion", "result", or None when all checks pass."""
+    details: dict = field(default_factory=dict)
