@@ -72,6 +72,10 @@ class ObjectFlowConfig:
     """A lost point is re-acquired where its predicted depth matches the observed depth within this, metres."""
     min_visible_points: int = 6
     """A frame pair needs at least this many points visible in both frames."""
+    min_points_for_rotation: int = 12
+    """Below this many points a frame pair gets a translation-only step (rotation is unreliable)."""
+    static_px: float = 0.25
+    """Median track displacement below which a frame pair counts as static (pose kept), pixels."""
     min_motion_px: float = 3.0
     """Median track displacement below which the object counts as not moved, pixels."""
     seed: int = 0

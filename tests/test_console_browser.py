@@ -68,6 +68,7 @@ def _wait_enabled(button, app, deadline: float) -> None:
 
 
 def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
+    """Approve the top rollout and the motion in the browser; the simulated arm must move."""
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing")
     from playwright.sync_api import expect, sync_playwright
@@ -75,8 +76,14 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
     from app.console import ConsoleApp
 
     t0 = time.monotonic()
-    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0,
-                     runs_root=tmp_path / "runs", autostart=True)
+    app = ConsoleApp(
+        host="127.0.0.1",
+        port=_free_port(),
+        task_name="block_stacking",
+        seed=0,
+        runs_root=tmp_path / "runs",
+        autostart=True,
+    )
     browser = page = None
     with sync_playwright() as pw:
         try:
@@ -129,11 +136,12 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
                 time.sleep(0.2)
             blocks_after = _block_positions(app)
             shift = max(float(np.linalg.norm(blocks_after[n] - blocks_before[n])) for n in blocks_before)
-            print(f"\nconsole e2e: arm moved {moved:.3f} rad, largest block shift {shift * 1000:.1f} mm, "
-                  f"{time.monotonic() - t0:.1f} s; status: {app.status_text!r}")
+            print(
+                f"\nconsole e2e: arm moved {moved:.3f} rad, largest block shift {shift * 1000:.1f} mm, "
+                f"{time.monotonic() - t0:.1f} s; status: {app.status_text!r}"
+            )
             assert moved > MIN_JOINT_CHANGE_RAD, (
-                f"arm joints changed by at most {moved:.4f} rad within {MOTION_TIMEOUT_S} s; "
-                f"status: {app.status_text}"
+                f"arm joints changed by at most {moved:.4f} rad within {MOTION_TIMEOUT_S} s; status: {app.status_text}"
             )
             assert page.locator("img").count() > 0
         finally:

@@ -23,9 +23,7 @@ def _safety_markdown(safety: Any) -> str:
     if safety is None:
         return ""
     ok = safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", None)
-    violations = (
-        safety.get("violations", []) if isinstance(safety, dict) else getattr(safety, "violations", [])
-    )
+    violations = safety.get("violations", []) if isinstance(safety, dict) else getattr(safety, "violations", [])
     if ok:
         return "**Safety check:** passed"
     items = "\n".join(f"- {v}" for v in list(violations or [])) or "- (no details)"
@@ -58,7 +56,9 @@ class DecisionPanel:
         self._request: DecisionRequest | None = None
         gui = server.gui
         self.estop = gui.add_button(
-            "E-STOP", color="red", icon=viser.Icon.HAND_STOP,
+            "E-STOP",
+            color="red",
+            icon=viser.Icon.HAND_STOP,
             hint="Halt the arm now and abort the episode.",
         )
         self.estop.on_click(lambda _: on_estop())
@@ -72,7 +72,8 @@ class DecisionPanel:
             self.execute = gui.add_button("Execute motion", disabled=True, color="green")
             self.abort = gui.add_button("Abort", disabled=True, color="orange")
             self.auto_approve = gui.add_checkbox(
-                "Auto-approve", False,
+                "Auto-approve",
+                False,
                 hint="Answer every decision with its default (the top rollout; execute if safe).",
             )
             self.start = gui.add_button("Start episode", disabled=True, visible=False)
@@ -109,8 +110,11 @@ class DecisionPanel:
             preselect = str(top_rollout) if top_rollout in ids else options[0]
             self.rollout.value = preselect  # type: ignore[misc]  # viser types the setter via its props mixin
         safety = payload.get("safety") if kind == "approve_motion" else None
-        safe = bool(safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", True)) \
-            if safety is not None else True
+        safe = (
+            bool(safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", True))
+            if safety is not None
+            else True
+        )
         if kind == "approve_motion":
             self.safety.content = _safety_markdown(safety) or "**Safety check:** no report"
             self.safety.visible = True

@@ -20,7 +20,7 @@ def _field(obj: Any, name: str, default: Any = None) -> Any:
 
 
 def scores_markdown(scores: Sequence[object], chosen: int | None = None) -> str:
-    """A markdown table of candidate scores, best first; the ``chosen`` row is bold.
+    """Render candidate scores as a markdown table, best first; the ``chosen`` row is bold.
 
     Args:
         scores: ``Score`` objects (or dicts with rollout_id, score, success, reason).
@@ -35,8 +35,7 @@ def scores_markdown(scores: Sequence[object], chosen: int | None = None) -> str:
         reason = str(_field(s, "reason", "")).replace("|", "/").replace("\n", " ")
         if len(reason) > 90:
             reason = reason[:87] + "..."
-        cells = [str(rid), f"{float(_field(s, 'score', 0.0)):.2f}",
-                 "yes" if _field(s, "success") else "no", reason]
+        cells = [str(rid), f"{float(_field(s, 'score', 0.0)):.2f}", "yes" if _field(s, "success") else "no", reason]
         if rid == chosen:
             cells = [f"**{c}**" if c else c for c in cells]
         lines.append("| " + " | ".join(cells) + " |")
@@ -59,16 +58,29 @@ class RolloutPanel:
         with server.gui.add_folder("Rollouts"):
             self._proposal = server.gui.add_markdown("_Waiting for the first proposal..._")
             self.grid = server.gui.add_image(
-                _PLACEHOLDER, label="Rollout grid", format="jpeg", jpeg_quality=85, visible=False,
+                _PLACEHOLDER,
+                label="Rollout grid",
+                format="jpeg",
+                jpeg_quality=85,
+                visible=False,
             )
             self._scores = server.gui.add_markdown("_No candidates scored yet._")
             self._flow_caption = server.gui.add_markdown("", visible=False)
             self.flow = server.gui.add_image(
-                _PLACEHOLDER, label="Flow", format="jpeg", jpeg_quality=85, visible=False,
+                _PLACEHOLDER,
+                label="Flow",
+                format="jpeg",
+                jpeg_quality=85,
+                visible=False,
             )
 
-    def show_scored(self, grid_image: np.ndarray, flow_images: Sequence[np.ndarray],
-                    scores: Sequence[object], proposal: object | None) -> None:
+    def show_scored(
+        self,
+        grid_image: np.ndarray,
+        flow_images: Sequence[np.ndarray],
+        scores: Sequence[object],
+        proposal: object | None,
+    ) -> None:
         """Show a freshly scored set of candidates.
 
         Args:

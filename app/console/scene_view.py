@@ -64,6 +64,19 @@ def depth_to_world_points(obs: Observation, max_points: int = MAX_CLOUD_POINTS) 
     return p_world.astype(np.float32), np.asarray(obs.rgb)[v, u].astype(np.uint8)
 
 
+def _distinct_points(points: np.ndarray, min_step_m: float = 1e-3) -> np.ndarray:
+    """Drop points closer than ``min_step_m`` to the previous kept one.
+
+    A centripetal Catmull-Rom spline through repeated points (the TCP dwelling
+    while the gripper closes) degenerates and the browser draws nothing.
+    """
+    kept = [points[0]]
+    for p in points[1:]:
+        if np.linalg.norm(p - kept[-1]) >= min_step_m:
+            kept.append(p)
+    return np.asarray(kept)
+
+
 class SceneView:
     """Owns every scene-tree node of the console (robot mirror and overlays)."""
 
@@ -111,39 +124,34 @@ class SceneView:
         thumb = np.ascontiguousarray(np.asarray(obs.rgb)[::THUMBNAIL_STRIDE, ::THUMBNAIL_STRIDE])
         with self._server.atomic():
             self._cloud = self._server.scene.add_point_cloud(
-                "/camera/cloud", points, colors, point_size=0.007, point_shape="square",
+                "/camera/cloud",
+                points,
+                colors,
+                point_size=0.007,
+                point_shape="square",
                 visible=self.visible["cloud"],
             )
             self._frustum = self._server.scene.add_camera_frustum(
-                "/camera/frustum", fov=fov_y, aspect=k.width / k.height, scale=0.12,
-                thickness=0.003, color=(40, 120, 220), image=thumb, format="jpeg",
-                jpeg_quality=80, wxyz=wxyz, position=T[:3, 3],
+                "/camera/frustum",
+                fov=fov_y,
+                aspect=k.width / k.height,
+                scale=0.12,
+                thickness=0.003,
+                color=(40, 120, 220),
+                image=thumb,
+                format="jpeg",
+                jpeg_quality=80,
+                wxyz=wxyz,
+                position=T[:3, 3],
             )
 
-    def show_grounding(self, Ts_world_tcp: np.ndarray | None, points_world: np.ndarray | None,
-                       colors: np.ndarray | None) -> None:
-        """The planned TCP path and the scene cloud the plan was grounded on.
+    def show_path(self, Ts_world_tcp: np.ndarray | None) -> None:
+        """Draw the planned TCP path (replacing the previous one).
 
         Args:
             Ts_world_tcp: (N, 4, 4) planned TCP poses, world frame, metres.
-            points_world: (M, 3) scene points, world frame, metres.
-            colors: (M, 3) uint8 colours of ``points_world``.
         """
         with self._server.atomic():
-            if points_world is not None and len(points_world) > 0:
-                pts = np.asarray(points_world, dtype=np.float32).reshape(-1, 3)
-                if pts.shape[0] > MAX_CLOUD_POINTS:
-                    pts_idx = np.linspace(0, pts.shape[0] - 1, MAX_CLOUD_POINTS).astype(np.int64)
-                else:
-                    pts_idx = np.arange(pts.shape[0])
-                cols = (
-                    np.asarray(colors, dtype=np.uint8).reshape(-1, 3)[pts_idx]
-                    if colors is not None and len(colors) == pts.shape[0] else (230, 140, 40)
-                )
-                self._grounded_cloud = self._server.scene.add_point_cloud(
-                    "/grounding/cloud", pts[pts_idx], cols, point_size=0.004,
-                    visible=self.visible["grounded_cloud"],
-                )
             self.clear_path()
             if Ts_world_tcp is None:
                 return
@@ -151,16 +159,49 @@ class SceneView:
             if Ts.shape[0] < 2:
                 return
             positions = Ts[:, :3, 3]
-            self._path = self._server.scene.add_spline_catmull_rom(
-                "/grounding/tcp_path", positions, thickness=0.006, color=(255, 0, 200),
-                visible=self.visible["path"],
-            )
+            curve = _distinct_points(positions)
+            if curve.shape[0] >= 2:
+                self._path = self._server.scene.add_spline_catmull_rom(
+                    "/grounding/tcp_path",
+                    curve,
+                    thickness=0.006,
+                    color=(255, 0, 200),
+                    visible=self.visible["path"],
+                )
             pick = np.unique(np.linspace(0, Ts.shape[0] - 1, PATH_AXES).astype(np.int64))
             self._path_axes = self._server.scene.add_batched_axes(
-                "/grounding/tcp_axes", batched_wxyzs=vtf.SO3.from_matrix(Ts[pick, :3, :3]).wxyz,
-                batched_positions=positions[pick], axes_length=0.04, axes_radius=0.003,
+                "/grounding/tcp_axes",
+                batched_wxyzs=vtf.SO3.from_matrix(Ts[pick, :3, :3]).wxyz,
+                batched_positions=positions[pick],
+                axes_length=0.04,
+                axes_radius=0.003,
                 visible=self.visible["path"],
             )
+
+    def show_grounded_cloud(self, points_world: np.ndarray | None, colors: np.ndarray | None) -> None:
+        """Draw the scene cloud the plan was grounded on (hidden unless its layer is on).
+
+        Args:
+            points_world: (M, 3) scene points, world frame, metres.
+            colors: (M, 3) uint8 colours of ``points_world``, or None for one flat colour.
+        """
+        if points_world is None or len(points_world) == 0:
+            return
+        pts = np.asarray(points_world, dtype=np.float32).reshape(-1, 3)
+        idx = np.arange(pts.shape[0])
+        if pts.shape[0] > MAX_CLOUD_POINTS:
+            # Unordered input: a fixed random subset avoids striding artefacts.
+            idx = np.sort(np.random.default_rng(0).choice(pts.shape[0], MAX_CLOUD_POINTS, replace=False))
+        cols: np.ndarray | tuple[int, int, int] = (230, 140, 40)
+        if colors is not None and len(colors) == pts.shape[0]:
+            cols = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)[idx]
+        self._grounded_cloud = self._server.scene.add_point_cloud(
+            "/grounding/cloud",
+            pts[idx],
+            cols,
+            point_size=0.006,
+            visible=self.visible["grounded_cloud"],
+        )
 
     def clear_path(self) -> None:
         """Remove the planned path (a new step is being planned)."""
@@ -185,7 +226,7 @@ class SceneView:
 
 
 def add_layer_controls(server: viser.ViserServer, view: SceneView) -> None:
-    """A collapsed "Layers" folder with one checkbox per overlay of ``view``."""
+    """Add a collapsed "Layers" folder with one checkbox per overlay of ``view``."""
     labels = {"cloud": "Camera point cloud", "grounded_cloud": "Grounding point cloud", "path": "Planned TCP path"}
     with server.gui.add_folder("Layers", expand_by_default=False):
         for layer, label in labels.items():

@@ -88,6 +88,7 @@ class ConsoleApp:
         self._result: EpisodeResult | None = None
         self._top_rollout: int | None = None
         self._episode_lock = threading.Lock()
+        self._stopped = False
 
     # -- public API ------------------------------------------------------------
 
@@ -176,8 +177,13 @@ class ConsoleApp:
 
             task = make_task(self._task_name, self._seed)
             self._runner = EpisodeRunner(
-                self._world, task, self._session, self._cfg, runs_root=self._runs_root,
-                seed=self._seed, listeners=[self._on_event],
+                self._world,
+                task,
+                self._session,
+                self._cfg,
+                runs_root=self._runs_root,
+                seed=self._seed,
+                listeners=[self._on_event],
             )
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()
@@ -196,7 +202,10 @@ class ConsoleApp:
         self._pump.post(("refresh", None))
 
     def stop(self) -> None:
-        """Abort any running episode, then shut the UI thread and the viser server down."""
+        """Abort any running episode, then shut the UI thread and the viser server down (idempotent)."""
+        if self._stopped:
+            return
+        self._stopped = True
         if self._runner is not None:
             self._runner.stop_event.set()
         self._session.abort()
@@ -254,8 +263,9 @@ class ConsoleApp:
             self._scene.sync_robot()
         self._decisions.set_status(self._status.text)
 
-    def _show_event(self, event: EpisodeEvent, scene: SceneView, rollouts: RolloutPanel,
-                    decisions: DecisionPanel) -> None:
+    def _show_event(
+        self, event: EpisodeEvent, scene: SceneView, rollouts: RolloutPanel, decisions: DecisionPanel
+    ) -> None:
         data = event.data
         if event.kind == "observation":
             scene.show_observation(data["obs"])
@@ -264,13 +274,17 @@ class ConsoleApp:
             scores = list(data.get("scores", []))
             self._top_rollout = top_rollout_id(scores)
             rollouts.show_scored(
-                data["grid_image"], list(data.get("flow_images", [])), scores, data.get("proposal"),
+                data["grid_image"],
+                list(data.get("flow_images", [])),
+                scores,
+                data.get("proposal"),
             )
             scene.clear_path()
         elif event.kind == "grounded":
             if data.get("flow_image") is not None:
                 rollouts.show_grounded_flow(data["flow_image"])
-            scene.show_grounding(data.get("Ts_world_tcp"), data.get("points_world"), data.get("colors"))
+            scene.show_path(data.get("Ts_world_tcp"))
+            scene.show_grounded_cloud(data.get("points_world"), data.get("colors"))
         elif event.kind == "trajectory_planned":
             decisions.show_safety(data.get("safety"))
         elif event.kind in ("episode_done", "error"):
@@ -294,8 +308,9 @@ class ConsoleApp:
             self._status.set_note(f"Not accepted: {exc}")
             self._pump.post(("request", self._session.pending))
             return
-        self._status.set_note(f"Sent: {decision.action}" + (
-            f" {decision.rollout_id}" if decision.rollout_id is not None else ""))
+        self._status.set_note(
+            f"Sent: {decision.action}" + (f" {decision.rollout_id}" if decision.rollout_id is not None else "")
+        )
         self._pump.post(("refresh", None))
 
     def _start_clicked(self) -> None:

@@ -69,9 +69,7 @@ class ConsoleStatus:
                 if event.kind == "trajectory_planned":
                     self._activity += " " + _safety_phrase(data.get("safety"))
             elif event.kind == "rollout_generated":
-                self._activity = (
-                    f"Imagined rollout {int(data.get('index', 0)) + 1} of {data.get('total', '?')}..."
-                )
+                self._activity = f"Imagined rollout {int(data.get('index', 0)) + 1} of {data.get('total', '?')}..."
             elif event.kind == "verified":
                 verdict = "succeeded" if data.get("success") else "failed"
                 reason = str(data.get("reason", "")).strip()
@@ -151,9 +149,7 @@ def _safety_phrase(safety: object) -> str:
     if safety is None:
         return ""
     ok = safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", None)
-    violations = (
-        safety.get("violations", []) if isinstance(safety, dict) else getattr(safety, "violations", [])
-    )
+    violations = safety.get("violations", []) if isinstance(safety, dict) else getattr(safety, "violations", [])
     if ok:
         return "Safety check passed."
     listed = "; ".join(str(v) for v in list(violations or [])[:3])
@@ -161,7 +157,7 @@ def _safety_phrase(safety: object) -> str:
 
 
 def _default_advice(request: DecisionRequest) -> str:
-    """A warning when the request's default is not the obvious "go ahead"."""
+    """Return a warning when the request's default is not the obvious "go ahead", else ""."""
     if request.kind == "choose_rollout" and request.default.action != "approve":
         return f"No candidate passed the rubric; the default is to {request.default.action}."
     if request.kind == "approve_motion" and request.default.action != "execute":

@@ -30,7 +30,8 @@ class ObjectFlow:
     Ts_motion: np.ndarray
     """(T, 4, 4) object motion frame 0 -> t, camera frame; entry 0 identity."""
     methods: tuple[str, ...]
-    """Per entry: "identity", "adjacent_ransac" or "failed_reused_previous"."""
+    """Per entry: "identity" (frame 0), "static" (pixels did not move), "adjacent_ransac",
+    "adjacent_translation" (too few points for a rotation) or "failed_reused_previous"."""
     valid_point_counts: tuple[int, ...]
     inlier_ratios: tuple[float, ...]
     rmse_by_step: tuple[float, ...]
@@ -148,8 +149,17 @@ def object_flow(
         good &= ok[t - 1] & on_mask(core[t], p1)
         # LK assumes one motion per window: drop points whose window sees something
         # else move: pixels off the object in both frames that changed (an occluding hand).
-        changed = cv2.absdiff(grays[t], grays[t - 1]) > cfg.change_threshold
-        foreign = changed & ~masks[t] & ~masks[t - 1]
+        # Compare against the previous frame shifted by the object's own image motion, so
+        # content moving with the object (a hand holding it) does not count as foreign.
+        if good.any():
+            du, dv = np.median(p1[good] - uv[t - 1][good], axis=0)
+        else:
+            du = dv = 0.0
+        shift = np.float32([[1, 0, du], [0, 1, dv]])
+        prev = cv2.warpAffine(grays[t - 1], shift, grays[t].shape[::-1], borderMode=cv2.BORDER_REPLICATE)
+        prev_mask = cv2.warpAffine(masks[t - 1].astype(np.uint8), shift, grays[t].shape[::-1]) > 0
+        changed = cv2.absdiff(grays[t], prev) > cfg.change_threshold
+        foreign = changed & ~masks[t] & ~prev_mask
         share = cv2.blur(foreign.astype(np.float32), (cfg.lk_window_px, cfg.lk_window_px))
         near = share > cfg.max_foreign_share
         good &= ~on_mask(near, uv[t - 1]) & ~on_mask(near, p1)
@@ -166,6 +176,22 @@ def object_flow(
             rmses.append(float("nan"))
             rots.append(0.0)
             failed.append(t)
+        elif float(np.median(np.linalg.norm(p1[good] - uv[t - 1][good], axis=1))) < cfg.static_px:
+            # The object's pixels did not move: keep its pose rather than integrate fit noise.
+            Ts[t] = Ts[t - 1]
+            methods.append("static")
+            ratios.append(1.0)
+            rmses.append(0.0)
+            rots.append(0.0)
+        elif k < cfg.min_points_for_rotation:
+            # Too few points to fix a rotation reliably: translate by the median 3D displacement.
+            step = np.eye(4)
+            step[:3, 3] = np.median(P1[good] - pts[t - 1, good], axis=0)
+            Ts[t] = step @ Ts[t - 1]
+            methods.append("adjacent_translation")
+            ratios.append(1.0)
+            rmses.append(float(np.sqrt(np.mean(np.sum((pts[t - 1, good] + step[:3, 3] - P1[good]) ** 2, axis=1)))))
+            rots.append(0.0)
         else:
             fit = ransac_kabsch(
                 pts[t - 1, good], P1[good], iterations=cfg.kabsch_ransac_iterations,

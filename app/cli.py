@@ -1,0 +1,128 @@
+"""The ``novaplan`` command line: headless runs, the operator console, benchmarks.
+
+Progress goes to stderr; with ``--json`` the last stdout line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from novaplan_core.config import NovaPlanConfig, PlannerConfig
+from novaplan_core.errors import NovaPlanError
+
+
+def _progress(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def _config(args: argparse.Namespace) -> NovaPlanConfig:
+    cfg = NovaPlanConfig()
+    planner = dataclasses.replace(
+        cfg.planner,
+        **{k: v for k, v in {"rollouts_per_proposal": args.rollouts}.items() if v is not None},
+    )
+    return dataclasses.replace(cfg, planner=planner)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.sim.world import SimWorld
+    from novaplan_core.supervisor import AutoSupervisor
+    from novaplan_core.tasks import make_task
+
+    cfg = _config(args)
+    if args.episodes < 1:
+        raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
+    world: SimWorld | None = None
+    episodes = []
+    for k in range(args.episodes):
+        seed = args.seed + k
+        task = make_task(args.task, seed)
+        world = world or SimWorld(seed)
+        _progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed}")
+        runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
+                               progress=lambda m, k=k: _progress(f"  ep {k + 1}: {m}"))
+        res = runner.run()
+        note = f" ({res.error})" if res.error else ""
+        _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
+                  f"{res.steps_completed}/{res.steps_total} steps, {res.wall_s:.1f} s{note}")
+        episodes.append(res.to_json())
+    rate = sum(e["success"] for e in episodes) / len(episodes)
+    summary = {"task": args.task, "seed": args.seed, "episodes": episodes, "success_rate": rate}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for e in episodes:
+            print(f"{e['episode_id']}: {'success' if e['success'] else 'failure'} "
+                  f"{e['steps_completed']}/{e['steps_total']} in {e['wall_s']} s -> {e['dir']}")
+        print(f"success rate {rate:.2f}")
+    return 0
+
+
+def cmd_console(args: argparse.Namespace) -> int:
+    from app.console import ConsoleApp
+
+    app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=_config(args),
+                     runs_root=Path(args.runs_dir))
+    app.start()
+    _progress(f"NovaPlan console on http://{args.host}:{args.port} (Ctrl-C to quit)")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        _progress("stopping")
+    finally:
+        app.stop()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="novaplan",
+        description="NovaPlan operator console and core: closed-loop video-language planning, "
+                    "grounded on a simulated Franka FR3 (offline, CPU only).",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--task", default="block_stacking", help="task of the simulated suite (default: block_stacking)")
+        sp.add_argument("--seed", type=int, default=0, help="seed of the first episode; layouts and rollouts follow it")
+        sp.add_argument("--runs-dir", default="runs", help="where episode run directories are written (default: runs)")
+        sp.add_argument("--rollouts", type=int, default=None,
+                        help=f"L, rollouts per proposal (default {PlannerConfig.rollouts_per_proposal})")
+
+    run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)")
+    common(run)
+    run.add_argument("--episodes", type=int, default=1, help="number of episodes (seeds seed, seed+1, ...)")
+    run.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
+    run.set_defaults(func=cmd_run)
+
+    con = sub.add_parser("console", help="start the viser operator console on the simulated world")
+    common(con)
+    con.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")
+    con.set_defaults(func=cmd_console)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except NovaPlanError as exc:
+        print(f"novaplan: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
