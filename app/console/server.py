@@ -54,6 +54,8 @@ class ConsoleApp:
         runs_root: Directory the episode's run directory is created in.
         autostart: Start the episode as soon as the console is up; otherwise the
             operator presses "Start episode" (or call ``start_episode``).
+        realtime_factor: 1 paces robot motion to wall-clock time so the operator can
+            watch it and E-STOP it; 0 runs the physics as fast as it goes.
     """
 
     def __init__(
@@ -66,7 +68,9 @@ class ConsoleApp:
         cfg: NovaPlanConfig | None = None,
         runs_root: Path = Path("runs"),
         autostart: bool = True,
+        realtime_factor: float = 1.0,
     ):
+        self._realtime_factor = realtime_factor
         self._host = host
         self._port = port
         self._task_name = task_name
@@ -184,6 +188,7 @@ class ConsoleApp:
                 runs_root=self._runs_root,
                 seed=self._seed,
                 listeners=[self._on_event],
+                realtime_factor=self._realtime_factor,
             )
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()
@@ -287,7 +292,7 @@ class ConsoleApp:
             scene.show_grounded_cloud(data.get("points_world"), data.get("colors"))
         elif event.kind == "trajectory_planned":
             decisions.show_safety(data.get("safety"))
-        elif event.kind in ("episode_done", "error"):
+        elif event.kind in ("episode_done", "error", "aborted"):
             decisions.disable_all()
             scene.sync_robot()
         else:

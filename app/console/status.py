@@ -84,10 +84,10 @@ class ConsoleStatus:
                     f"Episode finished: {verdict}, {data.get('steps_completed', '?')} step(s) completed."
                     + (f" {self._error}" if self._error else "")
                 )
-            elif event.kind == "error":
+            elif event.kind in ("error", "aborted"):
                 self._finished = True
                 message = str(data.get("message", "unknown error"))
-                if message.startswith("EpisodeAborted"):
+                if event.kind == "aborted":
                     self._error = f"Aborted: {message.partition(':')[2].strip() or 'by the operator'}"
                 else:
                     self._error = f"Error: {message}"

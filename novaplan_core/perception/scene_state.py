@@ -23,7 +23,7 @@ class PerceivedObject:
     centroid: np.ndarray
     """(3,) mean of the visible surface points."""
     top_z: float
-    """Highest visible point (95th percentile), metres."""
+    """Top of the visible points (90th percentile: robust to depth noise), metres."""
     num_pixels: int
     points: np.ndarray
     """(N, 3) visible surface points, world frame."""
@@ -43,7 +43,7 @@ def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject
     med = np.median(pts, axis=0)
     pts = pts[np.linalg.norm(pts - med, axis=1) < 0.06]
     return PerceivedObject(
-        name=name, centroid=pts.mean(axis=0), top_z=float(np.percentile(pts[:, 2], 95)),
+        name=name, centroid=pts.mean(axis=0), top_z=float(np.percentile(pts[:, 2], 90)),
         num_pixels=n, points=pts,
     )
 

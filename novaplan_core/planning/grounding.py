@@ -23,6 +23,10 @@ from novaplan_core.types import Observation
 
 GRIPPER_OPEN = GRIPPER_STROKE / 2.0
 GRIPPER_CLOSED = 0.0
+SUPPORT_CLEARANCE_M = 0.002
+"""Carried objects stay this far above the surface they are set on, metres."""
+SUPPORT_OVERLAP_M = 0.04
+"""The support counts as under the object when their xy centres are this close, metres."""
 MOTION_START_M = 0.003
 """The transport starts at the first frame whose object displacement exceeds this, metres."""
 
@@ -69,15 +73,42 @@ def _transport_frames(analysis: RolloutAnalysis, p0_cam: np.ndarray) -> np.ndarr
     return np.arange(start, max(end, start + 1) + 1)
 
 
+def _respect_supports(
+    Ms_world: np.ndarray, object_points: np.ndarray, support: PerceivedObject | None,
+) -> np.ndarray:
+    """Lift object poses whose carried points would sink into the table or the support.
+
+    Imagined motion is right to a few millimetres; pressing a held block that much
+    into the block below tilts it in the jaws. So the lowest carried point stays
+    ``SUPPORT_CLEARANCE_M`` above the table (z = 0) and, where the object overlaps the
+    support in xy, above the support's perceived top.
+    """
+    out = Ms_world.copy()
+    for k, M in enumerate(Ms_world):
+        pts = object_points @ M[:3, :3].T + M[:3, 3]
+        floor = 0.0
+        if support is not None:
+            centre = pts[:, :2].mean(axis=0)
+            if np.linalg.norm(centre - support.centroid[:2]) < SUPPORT_OVERLAP_M:
+                floor = max(floor, support.top_z)
+        lift = floor + SUPPORT_CLEARANCE_M - float(pts[:, 2].min())
+        if lift > 0:
+            out[k, 2, 3] += lift
+    return out
+
+
 def ground_object_flow(
     analysis: RolloutAnalysis, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig,
     *, x_ref: np.ndarray | None = None, T_world_park: np.ndarray | None = None,
+    support: PerceivedObject | None = None,
 ) -> GroundedMotion:
     """Turn the object's tracked motion into TCP waypoints through a top-down grasp.
 
     Args:
         x_ref: preferred gripper closing axis (see ``top_down_grasp``).
         T_world_park: if given, the path ends by returning the TCP there, out of the camera's way.
+        support: the perceived object the action places onto, if any; with the table it
+            bounds how low the carried object may go (see ``_respect_supports``).
     """
     grasp = top_down_grasp(target.points, max_width_m=cfg.grasp.max_opening_m, x_ref=x_ref)
     T_wc = obs.T_world_cam
@@ -85,7 +116,9 @@ def ground_object_flow(
     p0_cam = T_cw @ np.append(target.centroid, 1.0)
     frames = _transport_frames(analysis, p0_cam)
     Ms = analysis.flow.Ts_motion[frames]
-    Ts_transport = np.array([T_wc @ M @ T_cw @ grasp.T_world_tcp for M in Ms])
+    Ms_world = np.array([T_wc @ M @ T_cw for M in Ms])
+    Ms_world = _respect_supports(Ms_world, target.points, support)
+    Ts_transport = np.array([M @ grasp.T_world_tcp for M in Ms_world])
     lift = np.eye(4)
     lift[2, 3] = cfg.motion.pregrasp_height_m
     pre = lift @ grasp.T_world_tcp

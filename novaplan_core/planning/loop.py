@@ -99,8 +99,12 @@ class EpisodeRunner:
     def __init__(
         self, world: SimWorld, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
-        progress: Callable[[str], None] | None = None,
+        progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
     ):
+        """Args:
+            realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
+                to wall-clock time so an operator can watch and stop it (the console).
+        """
         self.world = world
         self.task = task
         self.supervisor = supervisor
@@ -109,6 +113,7 @@ class EpisodeRunner:
         self.listeners = list(listeners)
         self.progress = progress or (lambda msg: None)
         self.stop_event = threading.Event()
+        self.realtime_factor = realtime_factor
         self.kin = Fr3Kinematics(world.model)
         self.controller = SimArmController(world.scene, world.data, self.kin)
         self.video = SimVideoModel(world)
@@ -137,6 +142,21 @@ class EpisodeRunner:
         if decision.action == "abort":
             raise EpisodeAborted(f"step {request.step}: aborted at {request.kind} ({decision.note or 'no note'})")
         return decision
+
+    def _pacer(self, step: int) -> Callable[[float], None]:
+        """Tick callback: tell listeners the world moved, and keep sim time near wall time if asked."""
+        t_wall0, t_sim0 = time.monotonic(), None
+
+        def tick(t_sim: float) -> None:
+            nonlocal t_sim0
+            if t_sim0 is None:
+                t_sim0 = t_sim
+            self._emit("tick", step)
+            if self.realtime_factor > 0:
+                ahead = (t_sim - t_sim0) / self.realtime_factor - (time.monotonic() - t_wall0)
+                if ahead > 0:
+                    self.stop_event.wait(ahead)
+        return tick
 
     def _check_stop(self) -> None:
         if self.stop_event.is_set():
@@ -226,8 +246,9 @@ class EpisodeRunner:
         q_mid = obs.q.copy()
         q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
         x_ref = self.kin.fk(q_mid)[:3, 0]
+        support = blocks.get(colour_of(proposal.target_object)) if proposal.target_object else None
         grounded = ground_object_flow(analysis, obs, target, self.cfg, x_ref=x_ref,
-                                      T_world_park=self.kin.fk(HOME_QPOS))
+                                      T_world_park=self.kin.fk(HOME_QPOS), support=support)
         self.log.write_image(step, "flow.png", analysis.flow_image)
         pts, uv = depth_to_points(obs.depth, obs.intrinsics, stride=3)
         self._emit(
@@ -257,13 +278,15 @@ class EpisodeRunner:
         return traj, report
 
     # -- episode ------------------------------------------------------------------------------
-    def run(self) -> EpisodeResult:
+    def run(self, max_steps: int | None = None) -> EpisodeResult:
+        """Run the episode to the goal, an abort or an error; ``max_steps`` caps the executed steps."""
         t0 = time.time()
         self.world.reset(self.seed, layout=self.task.layout())
         self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name, goal=self.task.goal,
                        seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
         steps_done, recoveries, error, success = 0, 0, None, False
-        max_steps = self.task.steps_total + self.cfg.planner.max_recovery_attempts
+        budget = self.task.steps_total + self.cfg.planner.max_recovery_attempts
+        max_steps = budget if max_steps is None else min(max_steps, budget)
         step = 0
         try:
             last_failed = False
@@ -305,9 +328,7 @@ class EpisodeRunner:
                     raise UnsafeTrajectory("; ".join(report.violations))
                 self.progress(f"step {step}: executing {traj.duration:.1f} s of motion")
                 t = time.time()
-                result = self.controller.execute(
-                    traj, stop_event=self.stop_event, on_tick=lambda _t: self._emit("tick", step),
-                )
+                result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=self._pacer(step))
                 timing["execute_s"] = time.time() - t
                 self._emit("executed", step, {"completed": result.completed, "stopped": result.stopped,
                                               "duration_s": result.duration_s,
@@ -332,7 +353,10 @@ class EpisodeRunner:
             success = steps_done >= self.task.steps_total
         except Exception as exc:  # the log survives every failure
             error = f"{type(exc).__name__}: {exc}"
-            self._emit("error", step, {"message": error, "traceback": traceback.format_exc()}, message=error)
+            kind = "aborted" if isinstance(exc, EpisodeAborted) else "error"
+            self._emit(kind, step, {"message": error, "error_type": type(exc).__name__,
+                                    "traceback": traceback.format_exc()},
+                       message=error, error_type=type(exc).__name__)
             steps_done = self.task.steps_succeeded(self.world)
         wall = time.time() - t0
         res = EpisodeResult(

@@ -132,7 +132,7 @@ def check_trajectory(
     vmax = kin.velocity_limits * (1.0 + VELOCITY_SLACK)
     ws_lo, ws_hi = np.asarray(cfg.workspace_min, float), np.asarray(cfg.workspace_max, float)
     out = _Collector()
-    for k, (t, q, qd) in enumerate(zip(traj.times, traj.q, traj.qd)):
+    for t, q, qd in zip(traj.times, traj.q, traj.qd):
         for j in np.flatnonzero((q < lo) | (q > hi)):
             side, lim = ("below lower", kin.lower[j]) if q[j] < lo[j] else ("above upper", kin.upper[j])
             out.add(f"q{j}", f"t={t:.3f}s: {ARM_JOINTS[j]} q={q[j]:.4f} rad {side} limit {lim:.4f} rad")

@@ -42,8 +42,6 @@ GRIPPER_STROKE = 0.085
 """Robotiq 2F-85 stroke: distance between the pads when fully open, metres."""
 GRIPPER_TCP_OFFSET = 0.13
 """Flange (attachment_site) to TCP (midpoint between the pad centres) along +Z, metres."""
-GRIPPER_FORCE = 60.0
-"""Maximum closing force per finger, newtons."""
 
 CONTACT_SOLREF = (0.004, 1.0)
 """solref (time constant s, damping ratio) on pads and objects: stiff enough to hold a block."""
@@ -141,9 +139,13 @@ def _add_gripper(spec: mujoco.MjSpec) -> None:
         spec.add_actuator(
             name=f"finger_{side}", target=f"finger_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT,
             gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[2000.0] + [0] * 9,
-            biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0, -2000.0, -60.0] + [0] * 7,
+            # kv = 300 N s/m caps the jaw speed near 0.2 m/s, like a real 2F-85 (fast jaws
+            # that snap open kick a released block sideways).
+            biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0, -2000.0, -300.0] + [0] * 7,
+            # No forcerange: with the implicit integrator a clamped force still applies kv
+            # implicitly and the jaw stalls mid-stroke. kp alone sets the grip: kp * 25.4 mm
+            # is about 50 N on a 2-inch block.
             ctrlrange=[0.0, half_stroke], ctrllimited=True,
-            forcerange=[-GRIPPER_FORCE, GRIPPER_FORCE], forcelimited=True,
         )
 
 

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from novaplan_core.errors import ConfigError
-from novaplan_core.sim.hand import HandState, add_hand_to_scene, hand_joints_local, FINGERTIP_IDS
+from novaplan_core.sim.hand import FINGERTIP_IDS, HandState, add_hand_to_scene, hand_joints_local
 from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal, Rollout

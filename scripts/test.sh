@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Install everything (Chromium included) and run the whole suite: lint, types, pytest.
+# Extra arguments go to pytest (e.g. -m "not slow").
+set -euo pipefail
+NOVAPLAN_WITH_BROWSER=1 NOVAPLAN_EXTRAS=dev . "$(dirname "$0")/_setup.sh"
+echo "[test] ruff" >&2
+ruff check novaplan_core app tests
+echo "[test] mypy" >&2
+mypy novaplan_core app tests
+echo "[test] pytest" >&2
+exec python -m pytest -q "$@"
