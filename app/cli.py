@@ -47,8 +47,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         task = make_task(args.task, seed)
         world = world or SimWorld(seed)
         _progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed}")
+        def progress(msg: str, k: int = k) -> None:
+            _progress(f"  ep {k + 1}: {msg}")
+
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
-                               progress=lambda m, k=k: _progress(f"  ep {k + 1}: {m}"))
+                               progress=progress)
         res = runner.run()
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "

@@ -52,7 +52,7 @@ class DepthCalibrationConfig:
 class ObjectFlowConfig:
     """2D tracking, 3D lifting and per-frame-pair rigid fitting of the target object."""
 
-    num_keypoints: int = 256
+    num_keypoints: int = 512
     """K: keypoints sampled in the first-frame object mask."""
     lk_window_px: int = 15
     """Lucas-Kanade window side, pixels."""

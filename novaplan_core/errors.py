@@ -13,6 +13,10 @@ class ModelLoadError(NovaPlanError):
     """A robot or scene model could not be built."""
 
 
+class RenderError(NovaPlanError):
+    """Offscreen rendering of the simulated camera is not possible on this machine."""
+
+
 class CalibrationError(NovaPlanError):
     """Depth or hand calibration could not be computed from the data given."""
 

@@ -123,7 +123,7 @@ def test_kinematics_limits_and_bad_input(kin):
 
 def _reachable_targets(kin: Fr3Kinematics, n: int, seed: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[np.ndarray] = []
     while len(out) < n:
         T = kin.fk(rng.uniform(kin.lower, kin.upper))
         x, y, z = T[:3, 3]

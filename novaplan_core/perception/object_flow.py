@@ -155,14 +155,16 @@ def object_flow(
             du, dv = np.median(p1[good] - uv[t - 1][good], axis=0)
         else:
             du = dv = 0.0
-        shift = np.float32([[1, 0, du], [0, 1, dv]])
+        shift = np.array([[1, 0, du], [0, 1, dv]], dtype=np.float32)
         prev = cv2.warpAffine(grays[t - 1], shift, grays[t].shape[::-1], borderMode=cv2.BORDER_REPLICATE)
         prev_mask = cv2.warpAffine(masks[t - 1].astype(np.uint8), shift, grays[t].shape[::-1]) > 0
         changed = cv2.absdiff(grays[t], prev) > cfg.change_threshold
         foreign = changed & ~masks[t] & ~prev_mask
         share = cv2.blur(foreign.astype(np.float32), (cfg.lk_window_px, cfg.lk_window_px))
         near = share > cfg.max_foreign_share
-        good &= ~on_mask(near, uv[t - 1]) & ~on_mask(near, p1)
+        clean = good & ~on_mask(near, uv[t - 1]) & ~on_mask(near, p1)
+        # Prefer points clear of other motion, but keep enough to fit the step at all.
+        good = clean if clean.sum() >= cfg.min_points_for_rotation else good
         z = sample_depth_median(depth_metric[t], p1.astype(np.float64), core[t])
         good &= z > 0
         P1 = np.full((n, 3), np.nan)

@@ -8,7 +8,8 @@ import numpy as np
 from novaplan_core.errors import PerceptionError
 
 # OpenCV HSV: H in [0, 180), S and V in [0, 255].
-HSV_RANGES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]] | tuple] = {
+HsvBox = tuple[tuple[int, int, int], tuple[int, int, int]]
+HSV_RANGES: dict[str, tuple[HsvBox, ...]] = {
     "red": (((0, 130, 50), (7, 255, 255)), ((172, 130, 50), (180, 255, 255))),
     "yellow": (((18, 130, 60), (34, 255, 255)),),
     "green": (((45, 130, 40), (85, 255, 255)),),

@@ -12,7 +12,7 @@ YELLOW = (255, 230, 0)
 
 
 def _rainbow(k: int, n: int) -> tuple[int, int, int]:
-    hue = np.uint8([[[int(170 * k / max(1, n - 1)), 255, 255]]])
+    hue = np.array([[[int(170 * k / max(1, n - 1)), 255, 255]]], dtype=np.uint8)
     r, g, b = cv2.cvtColor(hue, cv2.COLOR_HSV2RGB)[0, 0]
     return int(r), int(g), int(b)
 

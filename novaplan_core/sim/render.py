@@ -7,11 +7,14 @@ renders once and reads both buffers. Shadows and anti-aliasing are off.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 
 import mujoco
 import numpy as np
+
+from novaplan_core.errors import RenderError
 
 ExtraGeoms = Callable[[mujoco.MjvScene], None]
 """Callback that appends user geoms (e.g. the simulated hand) to the scene before drawing."""
@@ -40,7 +43,15 @@ class RGBDCamera:
         with _GL_LOCK:
             self._gl = mujoco.GLContext(width, height)
             self._gl.make_current()
-            self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            try:
+                self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            except mujoco.FatalError as exc:
+                raise RenderError(
+                    f"offscreen OpenGL is unavailable ({exc}); MuJoCo chose its GL backend "
+                    f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}) when first imported: set "
+                    "MUJOCO_GL=egl (or osmesa) or import novaplan_core before mujoco, and install "
+                    "libegl1 libgl1-mesa-dri libopengl0 (or libosmesa6)"
+                ) from exc
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._zbuf = np.empty((height, width), dtype=np.float32)

@@ -78,10 +78,16 @@ class SimVideoModel:
         tips = closed[[FINGERTIP_IDS["thumb"], FINGERTIP_IDS["index"], FINGERTIP_IDS["middle"]]]
         self._grasp_local = tips.mean(axis=0)
 
-    def _hand_pose_for(self, grasp_point: np.ndarray, scale: float) -> np.ndarray:
-        """T_world_hand with palm down, fingers toward -y, grasp point at ``grasp_point``."""
-        # columns: hand x -> world -y, hand y -> world -x, hand z -> world -z
-        R = np.stack([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
+    def _hand_pose_for(self, grasp_point: np.ndarray, scale: float, yaw: float = 0.0) -> np.ndarray:
+        """T_world_hand, palm down, grasp point at ``grasp_point``.
+
+        At yaw 0 the fingers point to world -y (they wrap the side face the camera sees
+        edge-on, keeping the front face visible); ``yaw`` turns the hand about world z.
+        """
+        # columns at yaw 0: hand x -> world -y, hand y -> world -x, hand z -> world -z
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        R = Rz @ np.stack([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = grasp_point - R @ (self._grasp_local * scale)
@@ -145,7 +151,7 @@ class SimVideoModel:
         t_release = min(T - 3, t_place + max(2, int(round(2 * f))))
         lift = rng.uniform(0.06, 0.11)
         bulge = rng.normal(0.0, 0.02)
-        scale = rng.uniform(0.85, 0.97)
+        scale = rng.uniform(0.82, 0.92)
         yaw_goal_eff = yaw_goal if flaw is None else yaw0 + rng.normal(0, np.radians(10))
 
         hand_start = p_start + np.array([0.05, 0.45, 0.45])
@@ -175,7 +181,7 @@ class SimVideoModel:
             else:
                 p, yaw = p_goal, yaw_goal_eff
             obj_pos[k], obj_yaw[k] = p, yaw
-            grasp_c = p + np.array([0.0, 0.0, 0.018])  # fingertips on the upper half: less occlusion
+            grasp_c = p + np.array([0.0, 0.0, 0.022])  # fingertips on the upper half: less occlusion
             if k <= t_reach:
                 s = k / max(1, t_reach)
                 above = grasp_c + np.array([0.0, 0.0, 0.09])
@@ -199,6 +205,12 @@ class SimVideoModel:
                 g, grip = _interp(grasp_c, hand_exit, s), 0.15
             grasp_pts[k], grips[k] = g, grip
 
+        # A person grasps across a pair of faces: turn the (right) hand with the block, by
+        # the quarter turn that keeps its fingers closest to world -y. Then the thumb sits
+        # behind the block and the four fingers on a side face, leaving the front face,
+        # which the camera sees best, in view.
+        yaw_hand0 = min((yaw0 + q * np.pi / 2 for q in range(4)),
+                        key=lambda a: abs(float(np.arctan2(np.sin(a), np.cos(a)))))
         frames = np.zeros((T, *self._shape(), 3), dtype=np.uint8)
         depth_true = np.zeros((T, *self._shape()), dtype=np.float32)
         hands: list[np.ndarray | None] = []
@@ -208,10 +220,15 @@ class SimVideoModel:
             mujoco.mj_kinematics(self.world.model, d)
             mujoco.mj_camlight(self.world.model, d)
             if visible[k]:
-                hs = HandState(self._hand_pose_for(grasp_pts[k], scale), grips[k], scale)
+                hand_yaw = yaw_hand0 + (obj_yaw[k] - yaw0 if t_grasp < k <= t_release else
+                                        (yaw_goal_eff - yaw0 if k > t_release and flaw != "no_motion" else 0.0))
+                hs = HandState(self._hand_pose_for(grasp_pts[k], scale, hand_yaw), grips[k], scale)
                 joints = hs.joints_world()
                 hands.append(joints)
-                frames[k], depth_true[k] = self.world.render(d, lambda sc, j=joints: add_hand_to_scene(sc, j, scale))
+                def draw_hand(sc: mujoco.MjvScene, j: np.ndarray = joints) -> None:
+                    add_hand_to_scene(sc, j, scale)
+
+                frames[k], depth_true[k] = self.world.render(d, draw_hand)
             else:
                 hands.append(None)
                 frames[k], depth_true[k] = self.world.render(d)

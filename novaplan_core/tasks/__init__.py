@@ -6,7 +6,7 @@ from novaplan_core.errors import ConfigError
 from novaplan_core.tasks.base import Task
 from novaplan_core.tasks.block_stacking import BlockStacking
 
-TASKS: dict[str, type[Task]] = {"block_stacking": BlockStacking}
+TASKS: dict[str, type[BlockStacking]] = {"block_stacking": BlockStacking}
 """Task name -> class."""
 
 

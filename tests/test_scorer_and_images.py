@@ -1,0 +1,54 @@
+"""The geometric scorer follows the paper's hierarchy on rollouts with known flaws."""
+
+import numpy as np
+import pytest
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.perception.rollout_analysis import analyze_rollout
+from novaplan_core.perception.scene_state import perceive_blocks
+from novaplan_core.planning.images import CYAN, YELLOW, grid_image
+from novaplan_core.planning.scorer import score_rollout
+from novaplan_core.sim.video_model import FlawRates
+from tests.helpers import stacking_proposal, world_and_video
+
+
+def _score(flaws: FlawRates, seed: int):
+    world, video = world_and_video(seed=2, flaws=flaws)
+    obs = world.observe()
+    r = video.generate(world.copy_data(), stacking_proposal(), seed=seed)
+    a = analyze_rollout(r, obs, NovaPlanConfig())
+    return r, a, score_rollout(r, a, obs, perceive_blocks(obs))
+
+
+def test_clean_rollout_passes_the_result_check():
+    r, _, s = _score(FlawRates(0, 0, 0), seed=11)
+    assert r.sidecar["flaw"] is None
+    assert s.success and 0.3 <= s.score <= 1.0, s.reason
+    assert s.details["final_error_m"] < 0.02
+
+
+def test_no_motion_scores_zero():
+    r, _, s = _score(FlawRates(0, 0, 1.0), seed=12)
+    assert r.sidecar["flaw"] == "no_motion"
+    assert s.score == 0.0 and s.failed_check == "target"
+
+
+@pytest.mark.parametrize("flaw,rates", [("wrong_placement", FlawRates(1.0, 0, 0)), ("incomplete", FlawRates(0, 1.0, 0))])
+def test_misplaced_or_incomplete_scores_at_most_02(flaw, rates):
+    r, _, s = _score(rates, seed=13)
+    assert r.sidecar["flaw"] == flaw
+    assert s.score <= 0.2 and not s.success
+    assert s.failed_check in ("motion", "result")
+
+
+def test_grid_image_layout():
+    flows = [np.full((480, 640, 3), 10 * k, np.uint8) for k in range(5)]
+    finals = [np.full((480, 640, 3), 200, np.uint8) for _ in range(5)]
+    g = grid_image(flows, finals, [0, 1, 2, 3, 4], columns=4, tile_width=320)
+    tile_h = 240 + 4 + 240
+    assert g.shape == (2 * tile_h + 3 * 6, 4 * 320 + 5 * 6, 3)
+    # cyan divider between the flow image and the final frame of tile 0
+    assert tuple(g[6 + 240 + 1, 6 + 160]) == CYAN
+    # yellow "ID: 0" label in the top-left corner of tile 0
+    label = g[6 + 5:6 + 35, 6 + 5:6 + 90].reshape(-1, 3)
+    assert (np.abs(label.astype(int) - YELLOW).sum(axis=1) < 60).sum() > 30
