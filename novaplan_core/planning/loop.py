@@ -57,8 +57,13 @@ class StepTiming:
     """Wall-clock seconds of one step's stages."""
 
     generate_s: float = 0.0
+    """Imagining the L candidate rollouts."""
     score_s: float = 0.0
+    """Depth calibration, tracking and scoring of the candidates."""
+    regenerate_s: float = 0.0
+    """Re-imagining the chosen rollout from the live observation."""
     ground_s: float = 0.0
+    """Grounding the re-imagined rollout (depth, flow, grasp, EE path)."""
     plan_s: float = 0.0
     execute_s: float = 0.0
     verify_s: float = 0.0
@@ -121,6 +126,7 @@ class EpisodeRunner:
         self.episode_id = new_episode_id(task.name, seed)
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
         self.timings: list[StepTiming] = []
+        self._stage_s: dict[str, float] = {"generate_s": 0.0, "score_s": 0.0}
 
     # -- plumbing -----------------------------------------------------------------------------
     def _emit(self, kind: str, step: int, log: dict | None = None, **data) -> None:
@@ -171,10 +177,12 @@ class EpisodeRunner:
         for i in range(L):
             self._check_stop()
             self.progress(f"step {step}: generating rollout {i + 1}/{L}")
+            t0 = time.perf_counter()
             r = self.video.generate(
                 state, proposal, seed=first_seed + i, num_frames=self.cfg.planner.num_frames,
                 rollout_id=i, fps=self.cfg.planner.fps,
             )
+            t1 = time.perf_counter()
             self._emit("rollout_generated", step, None, index=i, total=L)
             try:
                 a = analyze_rollout(r, obs, self.cfg)
@@ -184,6 +192,8 @@ class EpisodeRunner:
             rollouts.append(r)
             analyses.append(a)
             scores.append(score_rollout(r, a, obs, blocks, error=err))
+            self._stage_s["generate_s"] += t1 - t0
+            self._stage_s["score_s"] += time.perf_counter() - t1
         return _Candidates(rollouts, analyses, scores)
 
     def _publish_candidates(self, step: int, cands: _Candidates, proposal: Proposal) -> np.ndarray:
@@ -233,10 +243,12 @@ class EpisodeRunner:
 
     def _ground(self, step: int, obs: Observation, proposal: Proposal, chosen: Rollout) -> tuple[RolloutAnalysis, GroundedMotion]:
         """Re-ground: imagine the chosen rollout again from the live observation, then ground it."""
+        t0 = time.perf_counter()
         live = self.video.generate(
             self.world.copy_data(), proposal, seed=chosen.seed, num_frames=self.cfg.planner.num_frames,
             rollout_id=chosen.rollout_id, fps=self.cfg.planner.fps,
         )
+        self._stage_s["regenerate_s"] = time.perf_counter() - t0
         analysis = analyze_rollout(live, obs, self.cfg)
         blocks = perceive_blocks(obs)
         target = blocks.get(colour_of(proposal.track_object))
@@ -303,14 +315,14 @@ class EpisodeRunner:
                     break
                 if last_failed:
                     recoveries += 1
-                timing = {}
-                t = time.time()
+                self._stage_s = {"generate_s": 0.0, "score_s": 0.0}
                 chosen, cands = self._choose(step, obs, proposal)
-                timing["generate_s"] = time.time() - t
+                timing = dict(self._stage_s)
                 self.progress(f"step {step}: grounding rollout {chosen.rollout_id}")
                 t = time.time()
                 analysis, grounded = self._ground(step, obs, proposal, chosen)
-                timing["ground_s"] = time.time() - t
+                timing["regenerate_s"] = self._stage_s.get("regenerate_s", 0.0)
+                timing["ground_s"] = time.time() - t - timing["regenerate_s"]
                 t = time.time()
                 traj, report = self._plan_motion(step, obs, proposal, grounded)
                 timing["plan_s"] = time.time() - t
