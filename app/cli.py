@@ -86,6 +86,22 @@ def cmd_console(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.suite == "core":
+        from novaplan_core.bench.core import run_core_benchmark
+
+        if args.repeats < 5:
+            raise NovaPlanError(f"--repeats={args.repeats}: medians need at least 5 repetitions")
+        result = run_core_benchmark(repeats=args.repeats, seed=args.seed, progress=_progress)
+    else:  # argparse restricts the choices
+        raise NovaPlanError(f"unknown benchmark suite {args.suite!r}")
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="novaplan",
@@ -113,6 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     con.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")
     con.set_defaults(func=cmd_console)
+    bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
+    bench.add_argument("suite", choices=["core"], help="core: the grounding stages on one rendered rollout")
+    bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
+    bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
+    bench.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
+    bench.set_defaults(func=cmd_bench)
     return p
 
 

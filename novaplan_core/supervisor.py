@@ -18,7 +18,7 @@ from novaplan_core.errors import ConfigError
 DecisionKind = Literal["choose_rollout", "approve_motion"]
 DECISION_ACTIONS: dict[str, tuple[str, ...]] = {
     "choose_rollout": ("approve", "pick", "regenerate", "abort"),
-    "approve_motion": ("execute", "abort"),
+    "approve_motion": ("execute", "reject", "abort"),
 }
 """Allowed ``Decision.action`` values per request kind."""
 
@@ -30,7 +30,7 @@ class Decision:
     action: str
     """One of ``DECISION_ACTIONS[kind]``."""
     rollout_id: int | None = None
-    """For ``pick``: the grid ID chosen."""
+    """For ``pick``: the grid ID chosen. (``reject`` of a motion goes back to the rollout choice.)"""
     note: str = ""
     """Free text recorded in the event log (who decided, why)."""
 

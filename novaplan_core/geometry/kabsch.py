@@ -8,6 +8,9 @@ import numpy as np
 
 from novaplan_core.errors import TrackingError
 
+_SCORE_POINTS = 96
+"""Correspondences each RANSAC hypothesis is scored on (a random subset, shared by all)."""
+
 
 def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rotation R and translation t with Q ~= R P + t.
@@ -81,10 +84,14 @@ def ransac_kabsch(
     idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(min(iterations, 64))]) if n < 6 else \
         rng.integers(0, n, size=(iterations, 3))
     R, t = _batched_kabsch(P[idx], Q[idx])
-    res = np.linalg.norm(np.einsum("bij,nj->bni", R, P) + t[:, None] - Q[None], axis=2)
+    # Score every hypothesis on one random subset (all hypotheses at once), then
+    # re-select the winner's inliers on all points.
+    sub = rng.choice(n, size=min(n, _SCORE_POINTS), replace=False)
+    moved = np.matmul(R, P[sub].T) + t[:, :, None]  # (B, 3, m)
+    res = np.sqrt(((moved - Q[sub].T[None]) ** 2).sum(axis=1))
     counts = (res < threshold_m).sum(axis=1)
     best = int(np.argmax(counts))
-    inliers = res[best] < threshold_m
+    inliers = np.linalg.norm(P @ R[best].T + t[best] - Q, axis=1) < threshold_m
     if inliers.sum() < 3:
         inliers = np.ones(n, dtype=bool)
     for _ in range(2):  # refit on the inlier set, then re-select inliers once

@@ -111,6 +111,22 @@ def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: Objec
     )
 
 
+def _lk_in_roi(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, mask: np.ndarray, cfg: ObjectFlowConfig):
+    """LK on a crop around the object (and its points) only: the pyramids dominate the cost."""
+    h, w = g0.shape
+    v, u = np.nonzero(mask)
+    if len(u) == 0 or len(p0) == 0:
+        return lk_step(g0, g1, p0, cfg)
+    pad = cfg.lk_window_px * (2 ** cfg.lk_pyramid_levels)
+    u0 = int(max(0, min(u.min(), p0[:, 0].min()) - pad))
+    u1 = int(min(w, max(u.max(), p0[:, 0].max()) + pad + 1))
+    v0 = int(max(0, min(v.min(), p0[:, 1].min()) - pad))
+    v1 = int(min(h, max(v.max(), p0[:, 1].max()) + pad + 1))
+    off = np.array([u0, v0], dtype=np.float32)
+    p1, ok = lk_step(g0[v0:v1, u0:u1], g1[v0:v1, u0:u1], p0 - off, cfg)
+    return p1 + off, ok
+
+
 def object_flow(
     frames: np.ndarray, depth_metric: np.ndarray, masks: np.ndarray, K: CameraIntrinsics, cfg: ObjectFlowConfig,
 ) -> ObjectFlow:
@@ -145,7 +161,7 @@ def object_flow(
     Ts = np.tile(np.eye(4), (T, 1, 1))
     methods, counts, ratios, rmses, rots, failed = ["identity"], [int(ok[0].sum())], [1.0], [0.0], [], []
     for t in range(1, T):
-        p1, good = lk_step(grays[t - 1], grays[t], uv[t - 1], cfg)
+        p1, good = _lk_in_roi(grays[t - 1], grays[t], uv[t - 1], masks[t - 1] | masks[t], cfg)
         good &= ok[t - 1] & on_mask(core[t], p1)
         # LK assumes one motion per window: drop points whose window sees something
         # else move: pixels off the object in both frames that changed (an occluding hand).

@@ -27,6 +27,8 @@ class PerceivedObject:
     num_pixels: int
     points: np.ndarray
     """(N, 3) visible surface points, world frame."""
+    bbox_px: tuple[int, int, int, int] = (0, 0, 0, 0)
+    """Mask bounding box (u_min, v_min, u_max, v_max), pixels."""
 
 
 def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject | None:
@@ -42,9 +44,10 @@ def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject
     # Drop the few depth pixels that straddle the object's silhouette.
     med = np.median(pts, axis=0)
     pts = pts[np.linalg.norm(pts - med, axis=1) < 0.06]
+    v, u = np.nonzero(mask)
     return PerceivedObject(
         name=name, centroid=pts.mean(axis=0), top_z=float(np.percentile(pts[:, 2], 90)),
-        num_pixels=n, points=pts,
+        num_pixels=n, points=pts, bbox_px=(int(u.min()), int(v.min()), int(u.max()), int(v.max())),
     )
 
 

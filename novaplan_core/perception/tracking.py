@@ -38,7 +38,7 @@ def sample_keypoints(mask: np.ndarray, k: int, rng: np.random.Generator, erode_p
 def lk_params(cfg: ObjectFlowConfig) -> dict:
     return dict(
         winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_pyramid_levels,
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 12, 0.02),
     )
 
 

@@ -14,11 +14,21 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.episode import EpisodeLog, new_episode_id
-from novaplan_core.errors import EpisodeAborted, NovaPlanError, UnsafeTrajectory
+from novaplan_core.errors import (
+    CalibrationError,
+    EpisodeAborted,
+    GraspError,
+    IKError,
+    NovaPlanError,
+    PerceptionError,
+    TrackingError,
+    UnsafeTrajectory,
+)
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
 from novaplan_core.perception.scene_state import perceive_blocks
@@ -31,7 +41,7 @@ from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.verification import Verdict, verify_step
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
-from novaplan_core.robot.safety import SafetyReport, check_trajectory
+from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
 from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
 from novaplan_core.sim.fr3 import HOME_QPOS
 from novaplan_core.sim.video_model import SimVideoModel
@@ -41,6 +51,8 @@ from novaplan_core.tasks.base import Task
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 Listener = Callable[["EpisodeEvent"], None]
+MAX_REGENERATIONS = 6
+"""Fresh candidate batches per step before the episode gives up."""
 
 
 @dataclass(frozen=True)
@@ -211,33 +223,41 @@ class EpisodeRunner:
                    grid_image=shown, flow_images=flows, scores=cands.scores, proposal=proposal)
         return grid
 
-    def _choose(self, step: int, obs: Observation, proposal: Proposal) -> tuple[Rollout, _Candidates]:
-        first_seed = self.seed * 100_000 + step * 1_000
+    def _choose(
+        self, step: int, obs: Observation, proposal: Proposal, rejected: set[int], cands: _Candidates | None,
+    ) -> tuple[Rollout, _Candidates]:
+        """Ask for a rollout; ``rejected`` holds seeds whose motion was refused (not offered by default)."""
+        base_seed = self.seed * 100_000 + step * 1_000
+        first_seed = base_seed if cands is None else cands.rollouts[0].seed
+        L = self.cfg.planner.rollouts_per_proposal
         while True:
-            cands = self._imagine(step, obs, proposal, first_seed)
-            self._publish_candidates(step, cands, proposal)
-            ranked = sorted(cands.scores, key=lambda s: -s.score)
-            best = ranked[0]
+            if cands is None:
+                cands = self._imagine(step, obs, proposal, first_seed)
+                self._publish_candidates(step, cands, proposal)
+            open_scores = [s for s, r in zip(cands.scores, cands.rollouts) if r.seed not in rejected]
+            best = max(open_scores, key=lambda s: s.score) if open_scores else None
             req = DecisionRequest(
                 kind="choose_rollout", step=step,
-                summary=f"step {step}: choose a rollout for '{proposal.action}' (top: ID {best.rollout_id}, "
-                        f"score {best.score:.2f})",
+                summary=f"step {step}: choose a rollout for '{proposal.action}'"
+                        + (f" (top: ID {best.rollout_id}, score {best.score:.2f})" if best else ""),
                 default=Decision("approve", rollout_id=best.rollout_id, note="auto: top score")
-                if best.success else Decision("regenerate", note="auto: no candidate passed"),
+                if best is not None and best.success else Decision("regenerate", note="auto: no candidate passed"),
                 payload={
                     "rollout_ids": [r.rollout_id for r in cands.rollouts],
                     "scores": [{"rollout_id": s.rollout_id, "score": s.score, "success": s.success,
                                 "reason": s.reason} for s in cands.scores],
+                    "rejected_ids": [r.rollout_id for r in cands.rollouts if r.seed in rejected],
                     "action": proposal.action,
                 },
             )
             decision = self._decide(req)
             if decision.action == "regenerate":
-                first_seed += self.cfg.planner.rollouts_per_proposal
-                if first_seed - (self.seed * 100_000 + step * 1_000) > 6 * self.cfg.planner.rollouts_per_proposal:
-                    raise EpisodeAborted(f"step {step}: no acceptable rollout after 6 regenerations")
+                first_seed += L
+                cands = None
+                if first_seed - base_seed > MAX_REGENERATIONS * L:
+                    raise EpisodeAborted(f"step {step}: no acceptable rollout after {MAX_REGENERATIONS} regenerations")
                 continue
-            rid = best.rollout_id if decision.action == "approve" else decision.rollout_id
+            rid = decision.rollout_id if decision.action == "pick" else (best.rollout_id if best else None)
             chosen = next(r for r in cands.rollouts if r.rollout_id == rid)
             return chosen, cands
 
@@ -278,8 +298,19 @@ class EpisodeRunner:
         ignore = [f"block_{colour_of(proposal.track_object)}"]
         if proposal.target_object:
             ignore.append(f"block_{colour_of(proposal.target_object)}")
+        base = self.world.copy_data()
+        # The safety layer knows the cell (as a real one has a model of it): the held block
+        # is checked at its pose relative to the grasp.
+        body = ignore[0]
+        adr = self.world.scene.block_qpos_adr[body]
+        T_world_obj = np.eye(4)
+        T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
+        T_world_obj[:3, :3] = rot.reshape(3, 3)
+        carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj)
         report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
-                                  base_data=self.world.copy_data())
+                                  base_data=base, carried=carried)
         sd = self.log.step_dir(step)
         np.savez(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
                  Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
@@ -316,26 +347,39 @@ class EpisodeRunner:
                 if last_failed:
                     recoveries += 1
                 self._stage_s = {"generate_s": 0.0, "score_s": 0.0}
-                chosen, cands = self._choose(step, obs, proposal)
-                timing = dict(self._stage_s)
-                self.progress(f"step {step}: grounding rollout {chosen.rollout_id}")
-                t = time.time()
-                analysis, grounded = self._ground(step, obs, proposal, chosen)
-                timing["regenerate_s"] = self._stage_s.get("regenerate_s", 0.0)
-                timing["ground_s"] = time.time() - t - timing["regenerate_s"]
-                t = time.time()
-                traj, report = self._plan_motion(step, obs, proposal, grounded)
-                timing["plan_s"] = time.time() - t
-                req = DecisionRequest(
-                    kind="approve_motion", step=step,
-                    summary=f"step {step}: approve the {traj.duration:.1f} s motion "
-                            f"({'safety check passed' if report.ok else 'SAFETY CHECK FAILED'})",
-                    default=Decision("execute", note="auto: safety check passed") if report.ok
-                    else Decision("abort", note="auto: safety check failed"),
-                    payload={"safety": {"ok": report.ok, "violations": list(report.violations)},
-                             "duration_s": traj.duration},
-                )
-                self._decide(req)
+                timing: dict[str, float] = {}
+                rejected: set[int] = set()
+                cands: _Candidates | None = None
+                while True:
+                    chosen, cands = self._choose(step, obs, proposal, rejected, cands)
+                    timing.update(self._stage_s)
+                    self.progress(f"step {step}: grounding rollout {chosen.rollout_id}")
+                    t = time.time()
+                    try:
+                        analysis, grounded = self._ground(step, obs, proposal, chosen)
+                        timing["regenerate_s"] = self._stage_s.get("regenerate_s", 0.0)
+                        timing["ground_s"] = time.time() - t - timing["regenerate_s"]
+                        t = time.time()
+                        traj, report = self._plan_motion(step, obs, proposal, grounded)
+                        timing["plan_s"] = time.time() - t
+                    except (TrackingError, GraspError, IKError, CalibrationError, PerceptionError) as exc:
+                        self._emit("grounding_failed", step, {"rollout_id": chosen.rollout_id,
+                                                              "error": f"{type(exc).__name__}: {exc}"})
+                        rejected.add(chosen.seed)
+                        continue
+                    req = DecisionRequest(
+                        kind="approve_motion", step=step,
+                        summary=f"step {step}: approve the {traj.duration:.1f} s motion "
+                                f"({'safety check passed' if report.ok else 'SAFETY CHECK FAILED'})",
+                        default=Decision("execute", note="auto: safety check passed") if report.ok
+                        else Decision("reject", note="auto: safety check failed; try another rollout"),
+                        payload={"safety": {"ok": report.ok, "violations": list(report.violations)},
+                                 "duration_s": traj.duration, "rollout_id": chosen.rollout_id},
+                    )
+                    if self._decide(req).action == "reject":
+                        rejected.add(chosen.seed)
+                        continue
+                    break
                 if not report.ok:  # nothing unvalidated reaches the robot, whoever approved it
                     raise UnsafeTrajectory("; ".join(report.violations))
                 self.progress(f"step {step}: executing {traj.duration:.1f} s of motion")

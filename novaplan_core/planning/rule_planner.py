@@ -18,8 +18,12 @@ from novaplan_core.sim.scene import BLOCK_SIZE
 from novaplan_core.types import Observation, Proposal
 
 FINISH = "FINISH: Hold position"
-STACK_XY_TOL_M = 0.025
-"""Perceived blocks this close in xy may be stacked, metres."""
+STACK_XY_TOL_M = 0.035
+"""Perceived (visible-surface) centroids this close in xy may be stacked, metres."""
+STACK_OVERLAP = 0.6
+"""... when the silhouettes overlap over this share of the narrower one's width ..."""
+STACK_TOUCH_PX = 8
+"""... and the upper one's bottom edge is at most this far above the lower one's top edge, pixels."""
 STACK_Z_TOL_M = 0.015
 """... when their tops differ by one block height within this, metres."""
 
@@ -35,10 +39,23 @@ def stacking_order(goal: str) -> list[str]:
 
 
 def perceived_on(upper: PerceivedObject, lower: PerceivedObject) -> bool:
-    """The camera sees ``upper`` standing on ``lower``."""
+    """The camera sees ``upper`` standing on ``lower``.
+
+    A block under another shows only its front, so its surface centroid shifts toward
+    the camera; the test therefore combines a loose 3D check (tops one block apart,
+    centroids close) with the image: the upper silhouette sits on the lower one, over
+    most of the lower one's width.
+    """
     dxy = np.linalg.norm(upper.centroid[:2] - lower.centroid[:2])
     dz = upper.top_z - lower.top_z
-    return bool(dxy < STACK_XY_TOL_M and abs(dz - BLOCK_SIZE) < STACK_Z_TOL_M)
+    if not (dxy < STACK_XY_TOL_M and abs(dz - BLOCK_SIZE) < STACK_Z_TOL_M):
+        return False
+    uu0, _, uu1, uv1 = upper.bbox_px
+    lu0, lv0, lu1, lv1 = lower.bbox_px
+    overlap = max(0, min(uu1, lu1) - max(uu0, lu0)) / max(1, min(uu1 - uu0, lu1 - lu0))
+    # the upper silhouette ends in the upper half of the lower one (its top face hides behind)
+    touching = lv0 - STACK_TOUCH_PX <= uv1 <= (lv0 + lv1) / 2
+    return bool(overlap >= STACK_OVERLAP and touching)
 
 
 def stack_height(order: list[str], blocks: dict[str, PerceivedObject]) -> int:

@@ -104,6 +104,18 @@ def _environment_geoms(model: mujoco.MjModel, robot: set[int], ignored: set[int]
     return out
 
 
+@dataclass(frozen=True)
+class CarriedObject:
+    """An object held in the gripper while the jaws are closed; checked as part of the robot."""
+
+    body: str
+    """Body name of the object (a free body)."""
+    T_tcp_obj: np.ndarray
+    """(4, 4) object pose in the TCP frame while held."""
+    tolerance_m: float = 0.001
+    """Penetration of the carried object up to this is accepted (resting contact), metres."""
+
+
 def check_trajectory(
     scene: SceneModel,
     kin: Fr3Kinematics,
@@ -112,6 +124,7 @@ def check_trajectory(
     *,
     ignore_bodies: Sequence[str] = (),
     base_data: mujoco.MjData | None = None,
+    carried: CarriedObject | None = None,
 ) -> SafetyReport:
     """Check a trajectory before it reaches the (simulated) robot.
 
@@ -124,6 +137,8 @@ def check_trajectory(
             block and the block it is stacked on). Unknown names raise ``ConfigError``.
         base_data: current world state; object poses are copied from it (default: the
             model's reference configuration, i.e. blocks where the spec put them).
+        carried: the object in the jaws; while they are closed it moves with the TCP and
+            its contacts with anything but the robot count (beyond its tolerance).
 
     Returns:
         The report; see :func:`require_safe` to turn it into an exception.
@@ -147,7 +162,7 @@ def check_trajectory(
             )
     n = len(traj.times)
     collision_idx = sorted(set(range(0, n, COLLISION_STRIDE)) | {n - 1})
-    min_clear = _collisions(scene, traj, collision_idx, ignore_bodies, base_data, out)
+    min_clear = _collisions(scene, traj, collision_idx, ignore_bodies, base_data, out, carried)
     violations = out.messages()
     return SafetyReport(ok=not violations, violations=violations, checked_samples=n, min_clearance_m=min_clear)
 
@@ -159,11 +174,15 @@ def _collisions(
     ignore_bodies: Sequence[str],
     base_data: mujoco.MjData | None,
     out: _Collector,
+    carried: CarriedObject | None = None,
 ) -> float:
     """Contact check on the chosen samples; returns the minimum clearance (m)."""
     model = scene.model
     robot = _body_ids(model, ROBOT_BODIES, required=True)
     ignored = _body_ids(model, ignore_bodies, required=True)
+    held = next(iter(_body_ids(model, [carried.body], required=True))) if carried else None
+    held_adr = int(model.jnt_qposadr[model.body_jntadr[held]]) if held is not None else None
+    closed = traj.gripper < 0.5 * float(np.max(traj.gripper)) if carried else np.zeros(len(traj.times), bool)
     env = _environment_geoms(model, robot, ignored)
     robot_geoms = [
         g for g in range(model.ngeom)
@@ -178,10 +197,28 @@ def _collisions(
     for k in idx:
         scratch.qpos[scene.arm_qpos_adr] = traj.q[k]
         scratch.qpos[scene.finger_qpos_adr] = traj.gripper[k]
+        holding = carried is not None and held_adr is not None and bool(closed[k])
+        if holding and carried is not None and held_adr is not None:
+            T_obj = traj.Ts_world_tcp[k] @ carried.T_tcp_obj
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, T_obj[:3, :3].reshape(-1))
+            scratch.qpos[held_adr:held_adr + 3] = T_obj[:3, 3]
+            scratch.qpos[held_adr + 3:held_adr + 7] = quat
+        elif held_adr is not None and base_data is not None:
+            scratch.qpos[held_adr:held_adr + 7] = base_data.qpos[held_adr:held_adr + 7]
         mujoco.mj_forward(model, scratch)
         t = float(traj.times[k])
         for c in scratch.contact[: scratch.ncon]:
             b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
+            if holding and carried is not None and held in (b1, b2):
+                other_b = b2 if b1 == held else b1
+                if other_b in robot or -c.dist <= carried.tolerance_m:
+                    continue
+                og = c.geom2 if b1 == held else c.geom1
+                other = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, og) or model.body(other_b).name
+                out.add(f"held-{og}", f"t={t:.3f}s: carried {carried.body} <-> {other} "
+                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {carried.tolerance_m * 1e3:.0f} mm)")
+                continue
             if (b1 in robot) == (b2 in robot):
                 continue  # environment-environment, or robot self-contact
             rb, eb = (b1, b2) if b1 in robot else (b2, b1)
@@ -214,4 +251,4 @@ def require_safe(report: SafetyReport) -> None:
     )
 
 
-__all__ = ["ROBOT_BODIES", "SafetyReport", "check_trajectory", "require_safe"]
+__all__ = ["ROBOT_BODIES", "CarriedObject", "SafetyReport", "check_trajectory", "require_safe"]

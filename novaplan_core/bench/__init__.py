@@ -1,0 +1,1 @@
+"""Benchmarks behind ``novaplan bench``: medians and ratios against references measured in the same run."""
