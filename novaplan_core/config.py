@@ -76,6 +76,8 @@ class ObjectFlowConfig:
     """Below this many points a frame pair gets a translation-only step (rotation is unreliable)."""
     static_px: float = 0.25
     """Median track displacement below which a frame pair counts as static (pose kept), pixels."""
+    anchor_refinement: bool = True
+    """Re-fit each frame's motion directly against frame 0 on points that keep their frame-0 position."""
     min_motion_px: float = 3.0
     """Median track displacement below which the object counts as not moved, pixels."""
     seed: int = 0
@@ -155,6 +157,8 @@ class MotionConfig:
     """Fraction of the FR3 joint velocity limits a trajectory may use."""
     max_ee_speed_mps: float = 0.25
     """Cartesian speed cap of the TCP, metres per second."""
+    level_tilt_below_deg: float = 15.0
+    """Object-flow motions that never tilt more than this are levelled (tilt = tracking noise); 0 = off."""
     pregrasp_height_m: float = 0.10
     """Approach the grasp from this far above along -approach, metres."""
     retreat_height_m: float = 0.10

@@ -31,7 +31,9 @@ class ObjectFlow:
     """(T, 4, 4) object motion frame 0 -> t, camera frame; entry 0 identity."""
     methods: tuple[str, ...]
     """Per entry: "identity" (frame 0), "static" (pixels did not move), "adjacent_ransac",
-    "adjacent_translation" (too few points for a rotation) or "failed_reused_previous"."""
+    "adjacent_ransac_translation" (the rotation did not pay for itself, see
+    ``_select_motion_model``), "adjacent_translation" (too few points for a rotation) or
+    "failed_reused_previous"."""
     valid_point_counts: tuple[int, ...]
     inlier_ratios: tuple[float, ...]
     rmse_by_step: tuple[float, ...]
@@ -109,6 +111,27 @@ def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: Objec
         Ts_motion=Ts, methods=tuple(methods), valid_point_counts=tuple(counts), inlier_ratios=tuple(ratios),
         rmse_by_step=tuple(rmses), rotation_degrees=tuple(rots), failed_steps=tuple(failed),
     )
+
+
+def _select_motion_model(P: np.ndarray, Q: np.ndarray, fit) -> tuple[np.ndarray, str]:
+    """Rigid step or pure translation, by the Bayesian information criterion.
+
+    A rotation fitted to a few dozen noisy points on a small object is mostly noise,
+    and composed over a video it random-walks into tens of degrees of tilt. The
+    rotation is kept only when it explains the inliers better than a translation
+    does by more than its three extra parameters cost: n ln(RSS_t / RSS_r) > 3 ln n.
+    """
+    n = len(P)
+    if n < 4:
+        return fit.T, "adjacent_ransac"
+    t_only = (Q - P).mean(axis=0)
+    rss_t = float(((P + t_only - Q) ** 2).sum())
+    rss_r = float(((P @ fit.R.T + fit.t - Q) ** 2).sum())
+    if rss_r <= 0 or n * np.log(max(rss_t, 1e-18) / max(rss_r, 1e-18)) > 3.0 * np.log(n):
+        return fit.T, "adjacent_ransac"
+    step = np.eye(4)
+    step[:3, 3] = t_only
+    return step, "adjacent_ransac_translation"
 
 
 def _lk_in_roi(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, mask: np.ndarray, cfg: ObjectFlowConfig):
@@ -215,13 +238,24 @@ def object_flow(
                 pts[t - 1, good], P1[good], iterations=cfg.kabsch_ransac_iterations,
                 threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng,
             )
-            Ts[t] = fit.T @ Ts[t - 1]
-            methods.append("adjacent_ransac")
+            step, method = _select_motion_model(pts[t - 1, good][fit.inliers], P1[good][fit.inliers], fit)
+            Ts[t] = step @ Ts[t - 1]
+            methods.append(method)
             ratios.append(fit.inlier_ratio)
             rmses.append(fit.rmse_m)
-            rots.append(rotation_angle_deg(fit.R))
+            rots.append(rotation_angle_deg(step[:3, :3]))
             idx = np.flatnonzero(good)
             good[idx[~fit.inliers]] = False
+        # Drift correction: re-fit frame 0 -> t directly on every point that still has
+        # its frame-0 position, so per-step fit errors do not random-walk.
+        anchored = good & ~np.isnan(X0[:, 0])
+        if cfg.anchor_refinement and methods[-1].startswith("adjacent") and anchored.sum() >= cfg.min_points_for_rotation:
+            afit = ransac_kabsch(X0[anchored], P1[anchored], iterations=cfg.kabsch_ransac_iterations,
+                                 threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng)
+            if afit.inlier_ratio >= 0.5:
+                step, _ = _select_motion_model(X0[anchored][afit.inliers], P1[anchored][afit.inliers], afit)
+                Ts[t] = step if step is not afit.T else afit.T
+                rots[-1] = rotation_angle_deg(Ts[t][:3, :3] @ Ts[t - 1][:3, :3].T)
         # Re-acquire lost points where the rigid motion puts them on the visible surface.
         lost = ~good & ~np.isnan(X0[:, 0])
         if lost.any():

@@ -73,6 +73,31 @@ def _transport_frames(analysis: RolloutAnalysis, p0_cam: np.ndarray) -> np.ndarr
     return np.arange(start, max(end, start + 1) + 1)
 
 
+def _level_small_tilts(Ms_world: np.ndarray, pivot: np.ndarray, below_deg: float) -> np.ndarray:
+    """Remove tilt (keep yaw and the pivot's path) when the whole motion tilts less than ``below_deg``.
+
+    Tracking a small object leaves a few degrees of tilt noise that would be placed
+    as a tilted, falling block; deliberate tilts (pouring, tipping) are larger and are
+    kept untouched. 0 disables this.
+    """
+    if below_deg <= 0:
+        return Ms_world
+    up = np.array([0.0, 0.0, 1.0])
+    tilts = [np.degrees(np.arccos(np.clip((M[:3, :3] @ up) @ up, -1.0, 1.0))) for M in Ms_world]
+    if max(tilts) >= below_deg:
+        return Ms_world
+    out = Ms_world.copy()
+    for k, M in enumerate(Ms_world):
+        x = M[:3, :3] @ np.array([1.0, 0.0, 0.0])
+        yaw = np.arctan2(x[1], x[0])
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        R = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        moved_pivot = M[:3, :3] @ pivot + M[:3, 3]
+        out[k, :3, :3] = R
+        out[k, :3, 3] = moved_pivot - R @ pivot
+    return out
+
+
 def _respect_supports(
     Ms_world: np.ndarray, object_points: np.ndarray, support: PerceivedObject | None,
 ) -> np.ndarray:
@@ -117,6 +142,7 @@ def ground_object_flow(
     frames = _transport_frames(analysis, p0_cam)
     Ms = analysis.flow.Ts_motion[frames]
     Ms_world = np.array([T_wc @ M @ T_cw for M in Ms])
+    Ms_world = _level_small_tilts(Ms_world, target.centroid, cfg.motion.level_tilt_below_deg)
     Ms_world = _respect_supports(Ms_world, target.points, support)
     Ts_transport = np.array([M @ grasp.T_world_tcp for M in Ms_world])
     lift = np.eye(4)

@@ -308,7 +308,8 @@ class EpisodeRunner:
         rot = np.zeros(9)
         mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
         T_world_obj[:3, :3] = rot.reshape(3, 3)
-        carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj)
+        carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
+                                support=ignore[1] if len(ignore) > 1 else None)
         report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
                                   base_data=base, carried=carried)
         sd = self.log.step_dir(step)

@@ -114,6 +114,10 @@ class CarriedObject:
     """(4, 4) object pose in the TCP frame while held."""
     tolerance_m: float = 0.001
     """Penetration of the carried object up to this is accepted (resting contact), metres."""
+    support: str | None = None
+    """Body the object is set down on: contact with it is the goal, so only deep penetration counts."""
+    support_tolerance_m: float = 0.008
+    """Penetration into the support accepted while setting down (perception error), metres."""
 
 
 def check_trajectory(
@@ -182,6 +186,8 @@ def _collisions(
     ignored = _body_ids(model, ignore_bodies, required=True)
     held = next(iter(_body_ids(model, [carried.body], required=True))) if carried else None
     held_adr = int(model.jnt_qposadr[model.body_jntadr[held]]) if held is not None else None
+    support_id = (next(iter(_body_ids(model, [carried.support], required=True)))
+                  if carried is not None and carried.support else None)
     closed = traj.gripper < 0.5 * float(np.max(traj.gripper)) if carried else np.zeros(len(traj.times), bool)
     env = _environment_geoms(model, robot, ignored)
     robot_geoms = [
@@ -212,12 +218,13 @@ def _collisions(
             b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
             if holding and carried is not None and held in (b1, b2):
                 other_b = b2 if b1 == held else b1
-                if other_b in robot or -c.dist <= carried.tolerance_m:
+                tol = carried.support_tolerance_m if other_b == support_id else carried.tolerance_m
+                if other_b in robot or -c.dist <= tol:
                     continue
                 og = c.geom2 if b1 == held else c.geom1
                 other = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, og) or model.body(other_b).name
                 out.add(f"held-{og}", f"t={t:.3f}s: carried {carried.body} <-> {other} "
-                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {carried.tolerance_m * 1e3:.0f} mm)")
+                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {tol * 1e3:.0f} mm)")
                 continue
             if (b1 in robot) == (b2 in robot):
                 continue  # environment-environment, or robot self-contact

@@ -29,6 +29,17 @@ from novaplan_core.types import Proposal, Rollout
 _COLOR_RE = re.compile(r"\b(" + "|".join(BLOCK_COLORS) + r")\b", re.IGNORECASE)
 
 
+_TURN_RE = re.compile(r"\b(half|quarter)?[ -]?turn|\brotat(e|ing)\b|\btwist", re.IGNORECASE)
+
+
+def requested_turn_deg(action: str) -> float:
+    """Yaw the action asks for: a half turn is 180 degrees, any other turn or rotation 90."""
+    m = _TURN_RE.search(action)
+    if m is None:
+        return 0.0
+    return 180.0 if (m.group(1) or "").lower() == "half" else 90.0
+
+
 def parse_pick_place(action: str, track_object: str) -> tuple[str, str | None]:
     """(object colour, target colour or None) from an action text like the paper's."""
     obj = _COLOR_RE.search(track_object)
@@ -153,6 +164,14 @@ class SimVideoModel:
         bulge = rng.normal(0.0, 0.02)
         scale = rng.uniform(0.82, 0.92)
         yaw_goal_eff = yaw_goal if flaw is None else yaw0 + rng.normal(0, np.radians(10))
+        # A requested turn is done by a quick twist of the wrist mid-transport, at
+        # 50-70 degrees per frame: the fast rotations object flow cannot follow.
+        spin = np.radians(requested_turn_deg(proposal.action))
+        spin_rate = np.radians(rng.uniform(50.0, 70.0))
+        spin_mid = 0.5 * (t_grasp + t_place)
+        spin_frames = int(np.ceil(abs(spin) / spin_rate)) if spin else 0
+        spin_start = int(round(spin_mid - spin_frames / 2))
+        yaw_goal_eff += spin
 
         hand_start = p_start + np.array([0.05, 0.45, 0.45])
         hand_exit = p_goal + np.array([0.05, 0.45, 0.45])
@@ -177,7 +196,9 @@ class SimVideoModel:
                 p = p + np.array([0.0, 0.0, (carry_top - max(p_start[2], p_goal[2]) + abs(p_goal[2] - p_start[2]))
                                   * np.sqrt(max(0.0, np.sin(np.pi * m)))])
                 p = p + bulge * np.sin(np.pi * m) * lateral
-                yaw = yaw0 + (yaw_goal_eff - yaw0) * m
+                yaw = yaw0 + (yaw_goal_eff - spin - yaw0) * m
+                if spin:
+                    yaw += float(np.sign(spin)) * min(abs(spin), max(0, k - spin_start) * spin_rate)
             else:
                 p, yaw = p_goal, yaw_goal_eff
             obj_pos[k], obj_yaw[k] = p, yaw

@@ -1,0 +1,147 @@
+"""An object's horizontal footprint, for grasping partial tabletop clouds.
+
+A camera sees the top and one or two sides of a block; the top face still spans the
+whole footprint. From it come the flush directions of the footprint (local minima of its
+width over yaw: where a caliper lies flat against a side, rotating-calipers style), its
+PCA axes, its centre, and, for a horizontal closing axis, the contacts a pad pair of
+given lateral half-width would make (the footprint's extremes inside the pad's slab).
+
+World frame, z up, metres; yaws are about world z, radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+YAW_BINS = 180
+"""Yaw samples over [0, pi) for the footprint width function (1 degree apart)."""
+MINIMUM_WINDOW = 8
+"""A yaw bin is a flush direction if no bin within this many (degrees) is narrower..."""
+MIN_PROMINENCE = 0.04
+"""A flush direction's width rises by at least this fraction MINIMUM_WINDOW degrees to either side.
+(A side lying flat against the caliper makes a V-shaped minimum; a square's corner
+clipped by the robust quantiles makes a shallow spurious one along the diagonal.)"""
+SIDE_BAND_M = 0.004
+"""Points within this of a contact extreme count as that contact's face, metres."""
+_CHUNK_ELEMENTS = 1 << 17
+"""(candidate, point) pairs per chunk: small matrices stay on OpenBLAS's single-thread path."""
+
+
+def cone_quality(cos_angle: np.ndarray, cos_mu: float) -> np.ndarray:
+    """Friction-cone margin (cos a - cos mu) / (1 - cos mu), clipped to [0, 1]."""
+    return np.clip((np.asarray(cos_angle) - cos_mu) / (1.0 - cos_mu), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SlabContacts:
+    """Per candidate: the footprint's extremes along a closing axis inside a lateral slab."""
+
+    lo: np.ndarray
+    """(C,) lowest coordinate along the closing axis, metres (inf when the slab is empty)."""
+    hi: np.ndarray
+    """(C,) highest coordinate, metres."""
+    count: np.ndarray
+    """(C,) footprint points inside the slab."""
+    quality: np.ndarray
+    """(C,) weaker contact's friction-cone quality from observed side normals, or the unseen value."""
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The object's horizontal footprint: flush directions, PCA axes, centre, height range."""
+
+    tree: cKDTree
+    """KD-tree over all object points."""
+    xy: np.ndarray
+    """(F, 2) subsampled footprint points, metres."""
+    normals: np.ndarray
+    """(F, 3) their unit normals."""
+    minima_yaw: np.ndarray
+    """(L,) yaws of local minima of the footprint width (flush directions), radians in [0, pi)."""
+    minima_width: np.ndarray
+    """(L,) footprint width at those yaws, metres."""
+    pca_yaw: np.ndarray
+    """(2,) yaws of the footprint's principal axes, radians."""
+    centre: np.ndarray
+    """(2,) footprint centre (mid-extents along the narrowest flush axis and its normal), metres."""
+    z_lo: float
+    """1st percentile of the object's z, metres."""
+    z_hi: float
+    """99th percentile of the object's z, metres."""
+
+    @staticmethod
+    def build(pts: np.ndarray, normals: np.ndarray, max_points: int, gen: np.random.Generator) -> Footprint:
+        """Footprint of (N, 3) points with (N, 3) normals, using at most ``max_points`` of them."""
+        sel = gen.choice(len(pts), max_points, replace=False) if len(pts) > max_points else np.arange(len(pts))
+        xy = pts[sel, :2]
+        yaws = np.arange(YAW_BINS) * (np.pi / YAW_BINS)
+        proj = xy @ np.stack([np.cos(yaws), np.sin(yaws)])
+        lo, hi = np.quantile(proj, [0.005, 0.995], axis=0)
+        width = hi - lo
+        window = np.stack([np.roll(width, s) for s in range(-MINIMUM_WINDOW, MINIMUM_WINDOW + 1)])
+        rise = np.minimum(window[0], window[-1]) - width
+        minima = np.flatnonzero((width <= window.min(axis=0) + 1e-12) & (rise >= MIN_PROMINENCE * width))
+        if len(minima) == 0:  # a round footprint: every direction is flush
+            minima = np.arange(YAW_BINS)
+        best = minima[np.argmin(width[minima])]
+        perp = (best + YAW_BINS // 2) % YAW_BINS
+        d0 = np.array([np.cos(yaws[best]), np.sin(yaws[best])])
+        d1 = np.array([-d0[1], d0[0]])
+        sign = 1.0 if perp == best + YAW_BINS // 2 else -1.0  # yaws[perp] is d1 or -d1
+        centre = d0 * 0.5 * (lo[best] + hi[best]) + d1 * sign * 0.5 * (lo[perp] + hi[perp])
+        evecs = np.linalg.eigh(np.cov((xy - xy.mean(axis=0)).T))[1]
+        z_lo, z_hi = np.quantile(pts[:, 2], [0.01, 0.99])
+        return Footprint(
+            tree=cKDTree(pts), xy=xy, normals=normals[sel], minima_yaw=yaws[minima], minima_width=width[minima],
+            pca_yaw=np.arctan2(evecs[1], evecs[0]), centre=centre, z_lo=float(z_lo), z_hi=float(z_hi),
+        )
+
+    def flush_offset(self, yaw: np.ndarray) -> np.ndarray:
+        """(C,) angle from each yaw to the nearest flush direction (modulo pi), radians in [0, pi/2]."""
+        diff = (np.asarray(yaw)[:, None] - self.minima_yaw[None, :] + np.pi / 2) % np.pi - np.pi / 2
+        return np.abs(diff).min(axis=1)
+
+    def slab_contacts(
+        self, d: np.ndarray, lat_seed: np.ndarray, half_width_m: float, cos_mu: float, unseen_quality: float,
+    ) -> SlabContacts:
+        """Where pads closing along horizontal unit axes ``d`` would touch the footprint.
+
+        Args:
+            d: (C, 2) unit closing axes in the xy plane.
+            lat_seed: (C,) slab centre along the left normal (-d_y, d_x), metres.
+            half_width_m: the slab's lateral half-width (the pad's), metres.
+            cos_mu: cosine of the friction-cone half-angle.
+            unseen_quality: quality of a contact with no observed side-face points.
+
+        Returns:
+            SlabContacts; a contact's quality uses the mean normal of the near-horizontal
+            footprint points within ``SIDE_BAND_M`` of its extreme (at least 3 of them).
+        """
+        C = len(d)
+        lo, hi = np.full(C, np.inf), np.full(C, -np.inf)
+        count = np.zeros(C, dtype=np.int64)
+        quality = np.ones(C)
+        xy_t = self.xy.T.copy()
+        side = (np.abs(self.normals[:, 2]) < 0.5).astype(float)
+        n_xy = self.normals[:, :2] * side[:, None]
+        chunk = max(8, _CHUNK_ELEMENTS // max(len(self.xy), 1))
+        for s in range(0, C, chunk):
+            sl = slice(s, s + chunk)
+            dc = d[sl]
+            along = dc @ xy_t
+            slab = np.abs(np.c_[-dc[:, 1], dc[:, 0]] @ xy_t - lat_seed[sl, None]) <= half_width_m
+            lo[sl] = np.where(slab, along, np.inf).min(axis=1)
+            hi[sl] = np.where(slab, along, -np.inf).max(axis=1)
+            count[sl] = slab.sum(axis=1)
+            q = quality[sl]
+            for edge, sign in ((lo[sl], -1.0), (hi[sl], 1.0)):
+                face = (slab & (np.abs(along - edge[:, None]) <= SIDE_BAND_M)).astype(float)
+                k = face @ side
+                mean_n = face @ n_xy
+                cos_a = sign * np.sum(mean_n * dc, axis=1) / np.maximum(np.linalg.norm(mean_n, axis=1), 1e-12)
+                q = np.minimum(q, np.where(k >= 3, cone_quality(cos_a, cos_mu), unseen_quality))
+            quality[sl] = q
+        return SlabContacts(lo=lo, hi=hi, count=count, quality=quality)
