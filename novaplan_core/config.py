@@ -103,6 +103,8 @@ class HandCalibrationConfig:
     """epsilon: new-mask-area ratio marking the interaction interval, grasp mode."""
     epsilon_non_prehensile: float = 0.95
     """epsilon for non-prehensile (poke) mode."""
+    finger_consensus_tol: float = 0.03
+    """Grasp-mode candidates whose scale exceeds the fingers' median by more than this are not contacts (inf = paper's plain max)."""
     fingertip_radius_px: int = 15
     """Radius of each projected fingertip circle, pixels."""
     delta_grasp_m: float = 0.05

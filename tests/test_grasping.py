@@ -20,7 +20,14 @@ from novaplan_core.grasping.gripper_model import (
 )
 from novaplan_core.grasping.proposer import AntipodalGraspProposer, estimate_normals
 from novaplan_core.grasping.selection import palm_line_distances, select_grasp
-from novaplan_core.grasping.synthetic import CAMERA_POS, CUBE_SIZE_M, Cube, benchmark_inputs, synthetic_scene
+from novaplan_core.grasping.synthetic import (
+    CAMERA_POS,
+    CUBE_SIZE_M,
+    Cube,
+    benchmark_inputs,
+    synthetic_scene,
+    visible_cube_points,
+)
 
 CFG = GraspConfig()
 
@@ -149,6 +156,13 @@ def test_contacts_elsewhere_leave_nothing_and_the_error_names_the_counts():
         select_grasp(grasps, scene.object_points, scene.scene_points, CFG, contact_points=far)
 
 
+def test_an_object_wider_than_the_stroke_has_no_candidates():
+    big = Cube(np.array([0.5, 0.0, 0.06]), 0.3, size=0.12)
+    pts = visible_cube_points(big, 2000, np.random.default_rng(0))
+    with pytest.raises(GraspError, match="wider than the 0.085 m stroke"):
+        AntipodalGraspProposer().propose(pts, rng=0)
+
+
 def test_antipodal_pairs_on_a_complete_cube_cloud():
     rng = np.random.default_rng(4)
     cube = Cube(np.array([0.4, -0.1, CUBE_SIZE_M / 2]), 0.4)
@@ -165,8 +179,6 @@ def test_antipodal_pairs_on_a_complete_cube_cloud():
 
 
 def _cube_face_points(cube: Cube, rng: np.random.Generator, eye: list[float]) -> np.ndarray:
-    from novaplan_core.grasping.synthetic import visible_cube_points
-
     return visible_cube_points(cube, 600, rng, camera=cube.centre + np.asarray(eye, dtype=float))
 
 

@@ -254,7 +254,12 @@ def out_of_frame_fractions(meshes: Sequence[tuple[np.ndarray, np.ndarray]], K: C
     W, H = K.width, K.height
     lo, hi = np.array([-margin * W, -margin * H]), np.array([(1 + margin) * W - 1, (1 + margin) * H - 1])
     out = np.ones(len(meshes))
-    parts, fids, origins, shapes, steps, slots = [], [], [], [], [], []
+    parts: list[np.ndarray] = []
+    fids: list[np.ndarray] = []
+    origins: list[np.ndarray] = []
+    shapes: list[np.ndarray] = []
+    steps: list[float] = []
+    slots: list[int] = []
     for i, (tris, behind) in enumerate(_mesh_triangles(meshes, K)):
         if behind or len(tris) == 0:
             continue

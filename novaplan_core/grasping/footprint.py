@@ -20,10 +20,14 @@ YAW_BINS = 180
 """Yaw samples over [0, pi) for the footprint width function (1 degree apart)."""
 MINIMUM_WINDOW = 8
 """A yaw bin is a flush direction if no bin within this many (degrees) is narrower..."""
+EXTREME_RANK = 2
+"""The footprint extent along a direction ignores this many most extreme points on each side."""
+PROMINENCE_BINS = 15
+"""Degrees to either side of a flush direction where its width rise is measured."""
 MIN_PROMINENCE = 0.04
-"""A flush direction's width rises by at least this fraction MINIMUM_WINDOW degrees to either side.
-(A side lying flat against the caliper makes a V-shaped minimum; a square's corner
-clipped by the robust quantiles makes a shallow spurious one along the diagonal.)"""
+"""A flush direction's width rises by at least this fraction PROMINENCE_BINS degrees to either side.
+(A side lying flat against the caliper makes a V-shaped minimum; noise on a corner can
+make shallow spurious ones.)"""
 SIDE_BAND_M = 0.004
 """Points within this of a contact extreme count as that contact's face, metres."""
 _CHUNK_ELEMENTS = 1 << 17
@@ -59,6 +63,8 @@ class Footprint:
     """(F, 2) subsampled footprint points, metres."""
     normals: np.ndarray
     """(F, 3) their unit normals."""
+    widths: np.ndarray
+    """(YAW_BINS,) footprint width along yaw k * pi / YAW_BINS, metres."""
     minima_yaw: np.ndarray
     """(L,) yaws of local minima of the footprint width (flush directions), radians in [0, pi)."""
     minima_width: np.ndarray
@@ -79,10 +85,12 @@ class Footprint:
         xy = pts[sel, :2]
         yaws = np.arange(YAW_BINS) * (np.pi / YAW_BINS)
         proj = xy @ np.stack([np.cos(yaws), np.sin(yaws)])
-        lo, hi = np.quantile(proj, [0.005, 0.995], axis=0)
+        k = min(EXTREME_RANK, len(xy) - 1)  # skip the k most extreme points: stray outliers
+        part = np.partition(proj, (k, len(xy) - 1 - k), axis=0)
+        lo, hi = part[k], part[len(xy) - 1 - k]
         width = hi - lo
         window = np.stack([np.roll(width, s) for s in range(-MINIMUM_WINDOW, MINIMUM_WINDOW + 1)])
-        rise = np.minimum(window[0], window[-1]) - width
+        rise = np.minimum(np.roll(width, PROMINENCE_BINS), np.roll(width, -PROMINENCE_BINS)) - width
         minima = np.flatnonzero((width <= window.min(axis=0) + 1e-12) & (rise >= MIN_PROMINENCE * width))
         if len(minima) == 0:  # a round footprint: every direction is flush
             minima = np.arange(YAW_BINS)
@@ -95,7 +103,7 @@ class Footprint:
         evecs = np.linalg.eigh(np.cov((xy - xy.mean(axis=0)).T))[1]
         z_lo, z_hi = np.quantile(pts[:, 2], [0.01, 0.99])
         return Footprint(
-            tree=cKDTree(pts), xy=xy, normals=normals[sel], minima_yaw=yaws[minima], minima_width=width[minima],
+            tree=cKDTree(pts), xy=xy, normals=normals[sel], widths=width, minima_yaw=yaws[minima], minima_width=width[minima],
             pca_yaw=np.arctan2(evecs[1], evecs[0]), centre=centre, z_lo=float(z_lo), z_hi=float(z_hi),
         )
 
@@ -103,6 +111,13 @@ class Footprint:
         """(C,) angle from each yaw to the nearest flush direction (modulo pi), radians in [0, pi/2]."""
         diff = (np.asarray(yaw)[:, None] - self.minima_yaw[None, :] + np.pi / 2) % np.pi - np.pi / 2
         return np.abs(diff).min(axis=1)
+
+    def width_at(self, yaw: np.ndarray) -> np.ndarray:
+        """(C,) footprint width along each yaw (any real value, period pi), interpolated, metres."""
+        f = (np.asarray(yaw) % np.pi) / (np.pi / YAW_BINS)
+        k = np.floor(f).astype(np.int64) % YAW_BINS
+        a = f - np.floor(f)
+        return (1.0 - a) * self.widths[k] + a * self.widths[(k + 1) % YAW_BINS]
 
     def slab_contacts(
         self, d: np.ndarray, lat_seed: np.ndarray, half_width_m: float, cos_mu: float, unseen_quality: float,

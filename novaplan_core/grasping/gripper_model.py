@@ -155,18 +155,27 @@ def palm_lines(Ts_world_tcp: np.ndarray, widths: np.ndarray) -> np.ndarray:
     return np.einsum("gij,gkj->gki", Ts[:, :3, :3], ends_g) + Ts[:, None, :3, 3]
 
 
-_QUERY_ORDER = ((0, 1), (2, 3), (4,), (5,))
-"""Boxes tested together, most often hit first (pads near the table); later groups skip colliders."""
-_SPHERES: dict[int, tuple[np.ndarray, ...]] = {b: (np.zeros(3),) for b in range(len(BOX_NAMES))}
-_SPHERES[4] = (np.array([-0.025, 0.0, 0.0]), np.array([0.025, 0.0, 0.0]))
-"""Bounding-sphere centres per box, offsets from the box centre: the flat housing gets two."""
+_QUERY_ORDER = (0, 1, 2, 3, 4, 5)
+"""Boxes in test order, most often hit first (pads near the table); later boxes skip colliders."""
 
 
-def _sphere_radius(b: int) -> float:
-    """Radius of the spheres bounding box b (half diagonal of the covered part), metres."""
-    half = BOX_HALVES[b].copy()
-    half[0] /= len(_SPHERES[b])
-    return float(np.linalg.norm(half))
+def _bounding_spheres(half: np.ndarray) -> tuple[np.ndarray, float]:
+    """Spheres covering a box: split along its longest axis into near-cubic pieces.
+
+    Returns:
+        ((S, 3) sphere centres relative to the box centre, their radius), metres.
+    """
+    axes = np.argsort(half)
+    n = max(1, int(round(half[axes[2]] / half[axes[1]])))
+    piece = half.copy()
+    piece[axes[2]] /= n
+    centres = np.zeros((n, 3))
+    centres[:, axes[2]] = ((n - 1) - 2.0 * np.arange(n)) * piece[axes[2]]  # +Z (fingertip) piece first
+    return centres, float(np.linalg.norm(piece))
+
+
+_SPHERES = tuple(_bounding_spheres(h) for h in BOX_HALVES)
+"""Per box: bounding-sphere centres (box frame) and radius; the KD-tree pre-selection volumes."""
 
 
 def _pairs_hit(
@@ -185,10 +194,12 @@ def collision_free(
 ) -> np.ndarray:
     """Which grasps keep every scene point farther than ``threshold_m`` from the gripper boxes.
 
-    Per box and still-free grasp, one batched KD-tree query finds the scene point nearest
-    the box's bounding sphere centre: farther than the sphere radius means the box is free,
-    inside the box means a collision. Only the undecided boxes get a ball query, whose
-    (grasp, point) pairs are tested exactly in the gripper frame. No Python loop over grasps.
+    Each box is covered by one or two bounding spheres (split along its longest axis). Per
+    sphere and still-free grasp, one batched KD-tree query finds the nearest scene point:
+    none within the radius means that part is free, one inside the box is a collision.
+    Only undecided spheres get a ball query, whose (grasp, point) pairs are tested exactly
+    in the gripper frame. Boxes go pads first, so most colliders drop out early. No Python
+    loop over grasps.
 
     Args:
         Ts_world_tcp: (G, 4, 4) grasp poses.
@@ -211,26 +222,26 @@ def collision_free(
     tree = tree if tree is not None else cKDTree(pts)
     R, t = Ts[:, :3, :3], Ts[:, :3, 3]
     centres_g = box_centres(o)  # (G, B, 3)
-    for group in _QUERY_ORDER:
-        for b in group:
-            for offset in _SPHERES[b]:
-                g = np.flatnonzero(free)
-                if len(g) == 0:
-                    return free
-                cb = centres_g[g, b]
-                sphere_w = np.einsum("gij,gj->gi", R[g], cb + offset) + t[g]
-                r = _sphere_radius(b) + threshold_m
-                dist, near = tree.query(sphere_w, k=1, distance_upper_bound=r, workers=-1)
-                close = np.flatnonzero(dist <= r)
-                hit = _pairs_hit(R, t, centres_g[:, b], BOX_HALVES[b], pts, g[close], near[close], threshold_m)
-                free[g[close[hit]]] = False
-                open_ = close[~hit]
-                if len(open_) == 0:
-                    continue
-                pairs = cKDTree(sphere_w[open_]).sparse_distance_matrix(tree, r, output_type="ndarray")
-                gi = g[open_[pairs["i"]]]
-                hit = _pairs_hit(R, t, centres_g[:, b], BOX_HALVES[b], pts, gi, pairs["j"], threshold_m)
-                free[gi[hit]] = False
+    for b in _QUERY_ORDER:
+        offsets, radius = _SPHERES[b]
+        for offset in offsets:
+            g = np.flatnonzero(free)
+            if len(g) == 0:
+                return free
+            cb = centres_g[g, b]
+            sphere_w = np.einsum("gij,gj->gi", R[g], cb + offset) + t[g]
+            r = radius + threshold_m
+            dist, near = tree.query(sphere_w, k=1, distance_upper_bound=r, workers=-1)
+            close = np.flatnonzero(dist <= r)
+            hit = _pairs_hit(R, t, centres_g[:, b], BOX_HALVES[b], pts, g[close], near[close], threshold_m)
+            free[g[close[hit]]] = False
+            open_ = close[~hit]
+            if len(open_) == 0:
+                continue
+            pairs = cKDTree(sphere_w[open_]).sparse_distance_matrix(tree, r, output_type="ndarray")
+            gi = g[open_[pairs["i"]]]
+            hit = _pairs_hit(R, t, centres_g[:, b], BOX_HALVES[b], pts, gi, pairs["j"], threshold_m)
+            free[gi[hit]] = False
     return free
 
 
@@ -269,7 +280,7 @@ def support_fraction(
     chunk = max(8, _CHUNK_ELEMENTS // len(pts))
     for s in range(0, len(Ts), chunk):
         sl = slice(s, s + chunk)
-        d2 = None
+        d2 = np.zeros((len(axes[sl]), p.shape[1]), dtype=np.float32)
         for i in range(3):
             x = axes[sl, i] @ p  # (C, N); small enough to stay on OpenBLAS's single-thread path
             x -= offsets[sl, i, None]
@@ -277,6 +288,6 @@ def support_fraction(
             x -= halves[sl, i, None]
             np.maximum(x, 0.0, out=x)
             np.square(x, out=x)
-            d2 = x if d2 is None else np.add(d2, x, out=d2)
+            d2 += x
         out[sl] = np.count_nonzero(d2 <= r2, axis=1) / len(pts)
     return out

@@ -17,12 +17,21 @@ Two candidate sources fill the requested count:
    sampled from the footprint's flush directions (local minima of its width over yaw;
    rotating-calipers), its PCA axes, and at random. The contacts are the footprint's
    extremes along the axis within the pad's lateral slab; the TCP is their midpoint at a
-   sampled height.
+   sampled height. q_antipodal is the product of three friction-cone margins: the axis'
+   angle to the nearest flush direction, the chord-to-full-width ratio of the slab (a
+   clipped corner is short), and the weaker contact's observed side-face normal (or
+   ``unseen_contact_quality`` where the camera saw no side face).
+
+At least ``fallback_fraction`` of the candidates come from (2); (1) fills the rest and
+(2) tops up whatever (1) cannot find.
 
 S_conf = q_antipodal * (0.25 + 0.75 * s_vertical) * (1 - w_c + w_c * s_centred), in [0, 1]:
 q_antipodal is the weaker contact's friction-cone margin, (cos a - cos mu) / (1 - cos mu);
-s_vertical rescales z . (0, 0, -1) from [min_approach_down, 1] to [0, 1]; s_centred
-falls off with the closing line's horizontal distance from the footprint centre.
+s_vertical rescales z . (0, 0, -1) from [min_approach_down, 1] to [0, 1]; s_centred =
+exp(-d^2 / 2 s^2) for the closing line's horizontal distance d from the footprint centre.
+The centring term is strong (w_c = 0.7, s = 6 mm) on purpose: on surface clouds the
+support score rises by about half when the closing region's side sweeps over a visible
+face parallel to the closing axis, which would pull the chosen grasp ~1.3 cm off-centre.
 """
 
 from __future__ import annotations
@@ -35,11 +44,13 @@ from scipy.spatial import cKDTree
 
 from novaplan_core.config import GraspConfig
 from novaplan_core.errors import GraspError
-from novaplan_core.grasping.grasp_set import GraspSet, frames_from_axes
 from novaplan_core.grasping.footprint import Footprint, cone_quality
+from novaplan_core.grasping.grasp_set import GraspSet, frames_from_axes
 from novaplan_core.grasping.gripper_model import PAD_HALF
 
 _DOWN = np.array([0.0, 0.0, -1.0])
+_CHORD_TOLERANCE = 0.03
+"""Chord-to-width shortfall put down to noise and sampling (measured <= 0.025 on noisy blocks)."""
 _ROUNDS = 4
 """Batches each candidate source may draw to fill its share."""
 _MIN_YIELD = 0.02
@@ -256,10 +267,17 @@ class AntipodalGraspProposer:
         lat_dir = np.c_[-x[:, 1], x[:, 0]]
         lat_seed = np.sum(seed_xy * lat_dir, axis=1)
         c = fp.slab_contacts(x[:, :2], lat_seed, PAD_HALF[1], cos_mu, self.unseen_contact_quality)
-        q = q_flush * c.quality
-        tcp = np.c_[x[:, :2] * (0.5 * (c.lo + c.hi))[:, None] + lat_dir * lat_seed[:, None], z_tcp]
-        width = c.hi - c.lo
-        ok = (c.count >= 5) & (width >= self.min_width_m) & (width <= self.max_opening_m) & (q > 0.0)
+        seen = c.count >= 5
+        # A slab that clips a corner (or passes off-centre over a round footprint) touches
+        # faces slanted to the axis: its chord falls short of the full width, by cos(slant).
+        chord = np.where(seen, c.hi - c.lo, 0.0)
+        ratio = chord / np.maximum(fp.width_at(np.arctan2(x[:, 1], x[:, 0])), 1e-9)
+        q_chord = cone_quality(np.minimum(ratio + _CHORD_TOLERANCE, 1.0), cos_mu)
+        q = q_flush * q_chord * c.quality
+        mid = np.where(seen, 0.5 * (np.where(seen, c.lo, 0.0) + np.where(seen, c.hi, 0.0)), 0.0)
+        tcp = np.c_[x[:, :2] * mid[:, None] + lat_dir * lat_seed[:, None], z_tcp]
+        width = chord
+        ok = seen & (width >= self.min_width_m) & (width <= self.max_opening_m) & (q > 0.0)
         idx = np.flatnonzero(ok)
         conf = self._score(q[idx], x[idx], z[idx], tcp[idx], fp)
         return GraspSet(frames_from_axes(x[idx], z[idx], tcp[idx]), width[idx], conf)

@@ -114,7 +114,11 @@ def select_grasp(
     if G == 0:
         raise GraspError("no grasp candidates to select from; need >= 1")
     obj = np.asarray(object_points, dtype=float)
-    scene = np.asarray(scene_points_without_object, dtype=float).reshape(-1, 3)
+    scene = np.asarray(scene_points_without_object, dtype=float)
+    if scene.size == 0:
+        scene = scene.reshape(0, 3)
+    if scene.ndim != 2 or scene.shape[1] != 3:
+        raise GraspError(f"scene_points_without_object have shape {scene.shape}; expected (M, 3)")
     if obj.ndim != 2 or obj.shape[1] != 3 or len(obj) == 0:
         raise GraspError(f"object_points have shape {obj.shape}; expected (N, 3) with N >= 1")
     opening = cfg.max_opening_m if collision_opening_m is None else collision_opening_m

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -229,8 +230,9 @@ def _capsule_meshes(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def hand_meshes(track: HandTrack, frames: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per frame ((V, 3) vertices at the estimate's scale, (F, 3) faces): the estimated mesh,
     or without one the capsule mesh of the joints (see ``_capsule_meshes``)."""
-    if track.vertices is not None:
-        return [(track.vertices[t], track.faces) for t in frames]
+    verts, faces = track.vertices, track.faces
+    if verts is not None and faces is not None:
+        return [(np.asarray(verts[t]), faces) for t in frames]
     V, F = _capsule_meshes(track.joints[list(frames)])
     return [(v, F) for v in V]
 
@@ -276,6 +278,11 @@ def _anchors(tips: np.ndarray, track: HandTrack, M: np.ndarray, D: np.ndarray, K
                  if (s := _tip_scale(tips[t0, FINGERTIP_IDS[f]], M[t0], D[t0], K, r)) is not None]
         if not cands:
             raise CalibrationError(f"anchor 1: no fingertip over the object at frame {t0}")
+        # The paper takes the largest scale (an occluded tip under-scales). A tip hovering
+        # in front of the object also overlaps its mask and over-scales; one hand has one
+        # scale, so fingers far above the fingers' median are not contacts (our addition).
+        med = float(np.median([c[0] for c in cands]))
+        cands = [c for c in cands if c[0] <= med * (1.0 + cfg.finger_consensus_tol)] or cands
         s0, finger = max(cands)
         p1 = tips[t1, FINGERTIP_IDS[finger]]
         s1 = _tip_scale(p1, M[t1], D[t1], K, r)
@@ -324,10 +331,11 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
                                f"allowed: {list(MODES)} / {list(FINGERS)} or None")
     grasp = mode == "grasp"
     nan3, nanT = np.full(3, np.nan), np.full((T, 3), np.nan)
-    reject = dict(valid=False, mode=mode, contact_finger=contact_finger or "", t_start=-1, t_corr=-1, t_end=-1,
-                  s_start=np.nan, s_end=np.nan, delta_t_start=nan3, d_err=nan3, tips_raw=nanT, tips_scaled=nanT,
-                  tips_calibrated=nanT, Ts_cam_hand=np.full((T, 4, 4), np.nan),
-                  frame_indices=np.zeros(0, dtype=np.int64), out_of_frame=np.full(T, np.nan))
+    reject: dict[str, Any] = dict(
+        valid=False, mode=mode, contact_finger=contact_finger or "", t_start=-1, t_corr=-1, t_end=-1, s_start=np.nan,
+        s_end=np.nan, delta_t_start=nan3, d_err=nan3, tips_raw=nanT, tips_scaled=nanT, tips_calibrated=nanT,
+        Ts_cam_hand=np.full((T, 4, 4), np.nan), frame_indices=np.zeros(0, dtype=np.int64), out_of_frame=np.full(T, np.nan),
+    )
     try:
         t0, t1 = interaction_interval(M, cfg.epsilon_grasp if grasp else cfg.epsilon_non_prehensile,
                                       end_reference=end_reference)

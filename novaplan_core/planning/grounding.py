@@ -14,7 +14,7 @@ import numpy as np
 
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import TrackingError
-from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
+from novaplan_core.grasping.top_grasp import Grasp
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.planning.switching import flow_switch_record
@@ -98,7 +98,7 @@ def _level_small_tilts(Ms_world: np.ndarray, pivot: np.ndarray, below_deg: float
     return out
 
 
-def _respect_supports(
+def respect_supports(
     Ms_world: np.ndarray, object_points: np.ndarray, support: PerceivedObject | None,
 ) -> np.ndarray:
     """Lift object poses whose carried points would sink into the table or the support.
@@ -123,19 +123,19 @@ def _respect_supports(
 
 
 def ground_object_flow(
-    analysis: RolloutAnalysis, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig,
-    *, x_ref: np.ndarray | None = None, T_world_park: np.ndarray | None = None,
-    support: PerceivedObject | None = None,
+    analysis: RolloutAnalysis, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig, grasp: Grasp,
+    *, T_world_park: np.ndarray | None = None, support: PerceivedObject | None = None,
+    switch_record: dict | None = None,
 ) -> GroundedMotion:
-    """Turn the object's tracked motion into TCP waypoints through a top-down grasp.
+    """Turn the object's tracked motion into TCP waypoints through a fixed grasp.
 
     Args:
-        x_ref: preferred gripper closing axis (see ``top_down_grasp``).
+        grasp: the grasp on ``target`` (it fixes T_obj->ee).
         T_world_park: if given, the path ends by returning the TCP there, out of the camera's way.
         support: the perceived object the action places onto, if any; with the table it
-            bounds how low the carried object may go (see ``_respect_supports``).
+            bounds how low the carried object may go (see ``respect_supports``).
+        switch_record: the flow-switch decision record to carry along (computed here when None).
     """
-    grasp = top_down_grasp(target.points, max_width_m=cfg.grasp.max_opening_m, x_ref=x_ref)
     T_wc = obs.T_world_cam
     T_cw = np.linalg.inv(T_wc)
     p0_cam = T_cw @ np.append(target.centroid, 1.0)
@@ -143,11 +143,20 @@ def ground_object_flow(
     Ms = analysis.flow.Ts_motion[frames]
     Ms_world = np.array([T_wc @ M @ T_cw for M in Ms])
     Ms_world = _level_small_tilts(Ms_world, target.centroid, cfg.motion.level_tilt_below_deg)
-    Ms_world = _respect_supports(Ms_world, target.points, support)
+    Ms_world = respect_supports(Ms_world, target.points, support)
     Ts_transport = np.array([M @ grasp.T_world_tcp for M in Ms_world])
-    lift = np.eye(4)
-    lift[2, 3] = cfg.motion.pregrasp_height_m
-    pre = lift @ grasp.T_world_tcp
+    record = switch_record or flow_switch_record(analysis.flow, cfg.switch.theta_max_deg, hand_flow=None)
+    return frame_path(grasp, Ts_transport, cfg, T_world_park, "object", frames, Ms, record)
+
+
+def frame_path(
+    grasp: Grasp, Ts_transport: np.ndarray, cfg: NovaPlanConfig, T_world_park: np.ndarray | None,
+    source: str, frames: np.ndarray, Ms_cam: np.ndarray, switch_record: dict,
+) -> GroundedMotion:
+    """Pre-grasp (back along the approach), grasp, close, transport, release, retreat (up), park."""
+    back = np.eye(4)
+    back[2, 3] = -cfg.motion.pregrasp_height_m
+    pre = grasp.T_world_tcp @ back
     retreat_up = np.eye(4)
     retreat_up[2, 3] = cfg.motion.retreat_height_m
     retreat = retreat_up @ Ts_transport[-1]
@@ -160,7 +169,7 @@ def ground_object_flow(
         labels.append("park")
         grip.append(GRIPPER_OPEN)
     return GroundedMotion(
-        flow_source="object", grasp=grasp, Ts_world_tcp=np.array(Ts), gripper=np.array(grip),
-        labels=tuple(labels), frame_indices=frames.astype(np.int64), Ts_motion_cam=Ms,
-        switch_record=flow_switch_record(analysis.flow, cfg.switch.theta_max_deg, hand_flow=None),
+        flow_source=source, grasp=grasp, Ts_world_tcp=np.array(Ts), gripper=np.array(grip),
+        labels=tuple(labels), frame_indices=frames.astype(np.int64), Ts_motion_cam=Ms_cam,
+        switch_record=switch_record,
     )

@@ -29,21 +29,26 @@ from novaplan_core.errors import (
     TrackingError,
     UnsafeTrajectory,
 )
+from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
 from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.perception.segmentation import colour_of
+from novaplan_core.planning.grasp_choice import choose_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
+from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow
 from novaplan_core.planning.images import grid_image
 from novaplan_core.planning.outputs import write_execution_step
 from novaplan_core.planning.rule_planner import FINISH, RulePlanner
 from novaplan_core.planning.scorer import score_rollout
+from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
 from novaplan_core.planning.verification import Verdict, verify_step
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
 from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
 from novaplan_core.sim.fr3 import HOME_QPOS
+from novaplan_core.sim.hand_estimator import SimHandEstimator
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
@@ -134,6 +139,7 @@ class EpisodeRunner:
         self.kin = Fr3Kinematics(world.model)
         self.controller = SimArmController(world.scene, world.data, self.kin)
         self.video = SimVideoModel(world)
+        self.hand_estimator = SimHandEstimator()
         self.planner = RulePlanner(task.goal)
         self.episode_id = new_episode_id(task.name, seed)
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
@@ -273,23 +279,50 @@ class EpisodeRunner:
         blocks = perceive_blocks(obs)
         target = blocks.get(colour_of(proposal.track_object))
         if target is None:
-            raise NovaPlanError(f"the {proposal.track_object} is not visible in the live observation")
+            raise PerceptionError(f"the {proposal.track_object} is not visible in the live observation")
+        support = blocks.get(colour_of(proposal.target_object)) if proposal.target_object else None
+        theta = self.cfg.switch.theta_max_deg
+        evaluation = object_flow_evaluation(analysis.flow, theta)
+        hand: HandFlowResult | None = None
+        if evaluation["should_switch_to_hand"] or not evaluation["valid"]:
+            est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
+            track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
+            hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand)
+        record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
+        selected = record["selected_flow"]
+        self.log.event("flow_switch", step, rollout_id=chosen.rollout_id, **record)
+        if selected == "none":
+            raise TrackingError(f"no usable flow for rollout {chosen.rollout_id}: {record['reason']}"
+                                + (f"; hand flow: {hand.rejection_reason}" if hand is not None else ""))
         # Prefer the grasp yaw that leaves the wrist (joint 7) mid-range, away from its limits.
         q_mid = obs.q.copy()
         q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
         x_ref = self.kin.fk(q_mid)[:3, 0]
-        support = blocks.get(colour_of(proposal.target_object)) if proposal.target_object else None
-        grounded = ground_object_flow(analysis, obs, target, self.cfg, x_ref=x_ref,
-                                      T_world_park=self.kin.fk(HOME_QPOS), support=support)
+        park = self.kin.fk(HOME_QPOS)
+        if selected == "hand" and hand is not None:
+            contact = contact_points_world(hand, obs.T_world_cam)
+            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
+                                  seed=chosen.seed)
+            grounded = ground_hand_flow(analysis, hand, obs, target, self.cfg, choice.grasp, record,
+                                        T_world_park=park, support=support)
+        else:
+            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, seed=chosen.seed)
+            grounded = ground_object_flow(analysis, obs, target, self.cfg, choice.grasp, T_world_park=park,
+                                          support=support, switch_record=record)
+        self.log.event("grasp", step, method=choice.method, T_world_tcp=choice.grasp.T_world_tcp,
+                       width_m=choice.grasp.width_m, score=choice.grasp.confidence,
+                       filters=choice.selection.counts if choice.selection is not None else None)
         self.log.write_image(step, "flow.png", analysis.flow_image)
         pts, uv = depth_to_points(obs.depth, obs.intrinsics, stride=3)
         self._emit(
             "grounded", step,
             {"flow_source": grounded.flow_source, "flow_switch": grounded.switch_record,
+             "hand_flow": hand.record() if hand is not None else None,
              "depth_calibration": analysis.calibration.__dict__, "object_motion": analysis.flow.record(),
              "grasp_T_world_tcp": grounded.grasp.T_world_tcp},
             flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp,
             points_world=transform_points(obs.T_world_cam, pts), colors=obs.rgb[uv[:, 1], uv[:, 0]],
+            hand_flow=hand, grasp_choice=choice, analysis=analysis,
         )
         return analysis, grounded
 

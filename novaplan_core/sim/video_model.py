@@ -62,6 +62,10 @@ class FlawRates:
     """The hand reaches and leaves; the object never moves."""
 
 
+TIP_RADIUS_M = 0.0085
+"""Finger radius at the tip of the simulated hand (scale 1), metres."""
+
+
 def _min_jerk(s: np.ndarray) -> np.ndarray:
     s = np.clip(s, 0.0, 1.0)
     return s**3 * (10 - 15 * s + 6 * s**2)
@@ -84,9 +88,10 @@ class SimVideoModel:
         self.world = world
         self.flaws = flaw_rates or FlawRates()
         self._data = mujoco.MjData(world.model)
-        # Grasp frame: the hand closes around a point between thumb and finger tips.
+        # Contact anchor: the mean of the four finger tips of the closed hand. The hand is
+        # placed so these tips rest on the side face they wrap (their capsule surfaces touch it).
         closed = hand_joints_local(1.0)
-        tips = closed[[FINGERTIP_IDS["thumb"], FINGERTIP_IDS["index"], FINGERTIP_IDS["middle"]]]
+        tips = closed[[FINGERTIP_IDS[f] for f in ("index", "middle", "ring", "pinky")]]
         self._grasp_local = tips.mean(axis=0)
 
     def _hand_pose_for(self, grasp_point: np.ndarray, scale: float, yaw: float = 0.0) -> np.ndarray:
@@ -180,6 +185,12 @@ class SimVideoModel:
         if np.linalg.norm(lateral) > 1e-6:
             lateral /= np.linalg.norm(lateral)
 
+        # A person grasps across a pair of faces: turn the (right) hand with the block, by
+        # the quarter turn that keeps its fingers closest to world -y. Then the thumb sits
+        # behind the block and the four fingers on a side face, leaving the front face,
+        # which the camera sees best, in view.
+        yaw_hand0 = min((yaw0 + q * np.pi / 2 for q in range(4)),
+                        key=lambda a: abs(float(np.arctan2(np.sin(a), np.cos(a)))))
         obj_pos = np.zeros((T, 3))
         obj_yaw = np.zeros(T)
         grasp_pts = np.zeros((T, 3))
@@ -202,7 +213,10 @@ class SimVideoModel:
             else:
                 p, yaw = p_goal, yaw_goal_eff
             obj_pos[k], obj_yaw[k] = p, yaw
-            grasp_c = p + np.array([0.0, 0.0, 0.022])  # fingertips on the upper half: less occlusion
+            # fingertips on the upper half of the face they wrap (less occlusion), touching it
+            hy = yaw_hand0 + (yaw - yaw0)
+            grasp_c = p + np.array([np.sin(hy), -np.cos(hy), 0.0]) * (BLOCK_SIZE / 2 + TIP_RADIUS_M * scale) \
+                + np.array([0.0, 0.0, 0.010])
             if k <= t_reach:
                 s = k / max(1, t_reach)
                 above = grasp_c + np.array([0.0, 0.0, 0.09])
@@ -226,12 +240,6 @@ class SimVideoModel:
                 g, grip = _interp(grasp_c, hand_exit, s), 0.15
             grasp_pts[k], grips[k] = g, grip
 
-        # A person grasps across a pair of faces: turn the (right) hand with the block, by
-        # the quarter turn that keeps its fingers closest to world -y. Then the thumb sits
-        # behind the block and the four fingers on a side face, leaving the front face,
-        # which the camera sees best, in view.
-        yaw_hand0 = min((yaw0 + q * np.pi / 2 for q in range(4)),
-                        key=lambda a: abs(float(np.arctan2(np.sin(a), np.cos(a)))))
         frames = np.zeros((T, *self._shape(), 3), dtype=np.uint8)
         depth_true = np.zeros((T, *self._shape()), dtype=np.float32)
         hands: list[np.ndarray | None] = []
