@@ -177,27 +177,36 @@ def new_area_ratios(masks: np.ndarray, reference: int = 0, *, uncovered: bool = 
     return diff.sum(axis=(1, 2)) / area
 
 
-def interaction_interval(masks: np.ndarray, epsilon: float, *, end_reference: str = "final") -> tuple[int, int]:
+def interaction_interval(masks: np.ndarray, epsilon: float, *, end_reference: str = "final_new") -> tuple[int, int]:
     """(t_start, t_end) of the hand-object interaction from (T, H, W) object masks.
 
     t_start: first frame whose new area against frame 0 reaches ``epsilon``
-    (|M_t minus M_0| / |M_0|). t_end with ``end_reference="final"`` (default): last
+    (|M_t minus M_0| / |M_0|). t_end with ``end_reference="final"``: last
     frame at which the final footprint is still uncovered by at least ``epsilon``
     (|M_last minus M_t| / |M_last|, i.e. the object has not arrived yet; robust to the
     object's image area changing). With ``"initial"``: the last frame whose new area
     against frame 0 reaches ``epsilon`` (literal rule; it is the video's last frame
-    whenever the object stays where it was put, after the hand has left).
+    whenever the object stays where it was put, after the hand has left). With
+    ``"final_new"``: the last frame whose area new against the final frame reaches
+    ``epsilon`` (|M_t minus M_last| / |M_last|): the exact mirror of t_start, and, since
+    occlusion only removes pixels, not stretched by the hand covering the object as it
+    lets go (``"final"`` is).
 
     Raises:
         CalibrationError: "no interaction ..." when the object never moves enough.
     """
-    if end_reference not in ("final", "initial"):
-        raise CalibrationError(f"end_reference={end_reference!r} is unknown; allowed: ['final', 'initial']")
+    if end_reference not in ("final", "initial", "final_new"):
+        raise CalibrationError(
+            f"end_reference={end_reference!r} is unknown; allowed: ['final_new', 'final', 'initial']"
+        )
     r0 = new_area_ratios(masks, 0)
     moved = np.flatnonzero(r0 >= epsilon)
     if moved.size == 0:
         raise CalibrationError(f"no interaction: new object-mask area peaks at {r0.max():.2f} < epsilon {epsilon}")
-    r1 = r0 if end_reference == "initial" else new_area_ratios(masks, -1, uncovered=True)
+    if end_reference == "initial":
+        r1 = r0
+    else:
+        r1 = new_area_ratios(masks, -1, uncovered=end_reference == "final")
     away = np.flatnonzero(r1 >= epsilon)
     t_start, t_end = int(moved[0]), (int(away[-1]) if away.size else -1)
     if t_end < t_start:
@@ -304,7 +313,7 @@ def _anchors(tips: np.ndarray, track: HandTrack, M: np.ndarray, D: np.ndarray, K
 
 def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, K: CameraIntrinsics,
                         cfg: HandCalibrationConfig, *, mode: str = "grasp", contact_finger: str | None = None,
-                        end_reference: str = "final") -> HandFlowResult:
+                        end_reference: str | None = None) -> HandFlowResult:
     """Dual-anchor calibration of a hand track against the object's metric depth.
 
     Args:
@@ -313,7 +322,9 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
         K: intrinsics (H, W must match); cfg: thresholds.
         mode: "grasp": the contact finger is the fingertip anchor of largest scale (only
             ``contact_finger`` when given); "non_prehensile": ``contact_finger`` (default "index").
-        end_reference: how t_end is found, see ``interaction_interval``.
+        end_reference: how t_end is found, see ``interaction_interval``; None picks "final_new"
+            for grasps (robust to the hand covering the object at release) and "final" for
+            pokes (their small motions never leave the final footprint by epsilon).
 
     Returns:
         The result; ``valid=False`` with a reason when there is no interaction, an anchor
@@ -338,7 +349,7 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
     )
     try:
         t0, t1 = interaction_interval(M, cfg.epsilon_grasp if grasp else cfg.epsilon_non_prehensile,
-                                      end_reference=end_reference)
+                                      end_reference=end_reference or ("final_new" if mode == "grasp" else "final"))
     except CalibrationError as e:
         return HandFlowResult(rejection_reason=str(e), **reject)
     checked = [t for t in range(t0, t1 + 1) if track.valid[t]]

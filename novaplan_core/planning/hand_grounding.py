@@ -23,11 +23,15 @@ ONSET_NEW_AREA = 0.05
 """The object has not moved yet while its new mask area stays below this share of the initial one."""
 
 
-def contact_points_world(hand: HandFlowResult, T_world_cam: np.ndarray) -> np.ndarray:
-    """(1, 3) the calibrated contact fingertip at t_start, world frame: the grasp selector's prior."""
-    p = hand.tips_calibrated[hand.t_start]
+def contact_points_world(hand: HandFlowResult, T_world_cam: np.ndarray, frame: int) -> np.ndarray:
+    """(1, 3) the calibrated contact fingertip at ``frame``, world frame: the grasp selector's prior.
+
+    The frame should be the motion onset: the live object is still at rest there,
+    whereas at t_start (mask moved by epsilon) it has already travelled about its size.
+    """
+    p = hand.tips_calibrated[frame]
     if not np.all(np.isfinite(p)):
-        raise TrackingError(f"hand flow has no calibrated contact tip at t_start={hand.t_start}")
+        raise TrackingError(f"hand flow has no calibrated contact tip at frame {frame}")
     return (T_world_cam[:3, :3] @ p + T_world_cam[:3, 3])[None]
 
 
@@ -41,17 +45,31 @@ def motion_onset(analysis: RolloutAnalysis, hand: HandFlowResult) -> int:
     return max(still)
 
 
+def motion_arrival(analysis: RolloutAnalysis, hand: HandFlowResult) -> int:
+    """First frame from t_end on at which the object sits in its final footprint (the release).
+
+    The calibration's t_end anchor falls while the object is still about its size from
+    where it ends; the gripper must follow the hand on to the arrival (with the drift
+    correction at full weight from t_end).
+    """
+    ratios = new_area_ratios(analysis.masks, -1)
+    seen = np.isfinite(hand.Ts_cam_hand[:, 0, 0])
+    done = [t for t in range(max(hand.t_end, 0), len(ratios)) if ratios[t] < ONSET_NEW_AREA and seen[t]]
+    return min(done) if done else max(t for t in range(len(ratios)) if seen[t])
+
+
 def ground_hand_flow(
     analysis: RolloutAnalysis, hand: HandFlowResult, obs: Observation, target: PerceivedObject,
     cfg: NovaPlanConfig, grasp: Grasp, switch_record: dict, *,
     T_world_park: np.ndarray | None = None, support: PerceivedObject | None = None,
 ) -> GroundedMotion:
-    """TCP waypoints that follow the calibrated hand from the motion onset to the release."""
+    """TCP waypoints that follow the calibrated hand from the motion onset to the arrival."""
     if not hand.valid:
         raise TrackingError(f"hand flow is not valid: {hand.rejection_reason}")
     T_wc = obs.T_world_cam
     onset = motion_onset(analysis, hand)
-    frames = np.array([t for t in range(onset, hand.t_end + 1) if np.isfinite(hand.Ts_cam_hand[t, 0, 0])])
+    arrival = motion_arrival(analysis, hand)
+    frames = np.array([t for t in range(onset, arrival + 1) if np.isfinite(hand.Ts_cam_hand[t, 0, 0])])
     if len(frames) < 2:
         raise TrackingError(f"hand flow covers {len(frames)} frame(s) from the onset {onset}; need >= 2")
     T_cam_tcp = np.linalg.inv(T_wc) @ grasp.T_world_tcp

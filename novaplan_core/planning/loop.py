@@ -36,7 +36,7 @@ from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning.grasp_choice import choose_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
-from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow
+from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
 from novaplan_core.planning.images import grid_image
 from novaplan_core.planning.outputs import write_execution_step
 from novaplan_core.planning.rule_planner import FINISH, RulePlanner
@@ -300,7 +300,7 @@ class EpisodeRunner:
         x_ref = self.kin.fk(q_mid)[:3, 0]
         park = self.kin.fk(HOME_QPOS)
         if selected == "hand" and hand is not None:
-            contact = contact_points_world(hand, obs.T_world_cam)
+            contact = contact_points_world(hand, obs.T_world_cam, motion_onset(analysis, hand))
             choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
                                   seed=chosen.seed)
             grounded = ground_hand_flow(analysis, hand, obs, target, self.cfg, choice.grasp, record,

@@ -59,8 +59,16 @@ def score_rollout(
     if p0 is None:
         return Score(rid, 0.0, False, "target: tracked object not visible in the first frame", "target")
     # The object's path: frame-0 centroid carried by the fitted motion (camera frame -> world).
-    p0_cam = np.linalg.inv(T_wc) @ np.append(p0, 1.0)
-    path = np.array([(T_wc @ (T @ p0_cam))[:3] for T in flow.Ts_motion])
+    # Where point tracking broke (fast turns, occlusion) the per-frame mask centroids stand
+    # in: losing track is the tracker's failure, not the video's physics.
+    if flow.valid:
+        p0_cam = np.linalg.inv(T_wc) @ np.append(p0, 1.0)
+        path = np.array([(T_wc @ (T @ p0_cam))[:3] for T in flow.Ts_motion])
+        path_source = "object flow"
+    else:
+        seen = [analysis.object_surface_centroid(t, T_wc, obs.intrinsics) for t in range(len(rollout.frames))]
+        path = np.array([c for c in seen if c is not None])
+        path_source = "mask centroids"
     moved = float(np.linalg.norm(path[-1] - path[0]))
     tracked_colour = colour_of(rollout.proposal.track_object)
     for colour in scene:
@@ -78,14 +86,13 @@ def score_rollout(
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
     a0, a1 = analysis.masks[0].sum(), analysis.masks[-1].sum()
     ratio = a1 / max(a0, 1)
-    if not flow.valid:
-        return Score(rid, 0.1, False, f"physics: object flow lost at frames {list(flow.failed_steps)[:5]}", "physics")
     if steps.max() > TELEPORT_STEP_M:
         return Score(rid, 0.1, False, f"physics: object jumps {steps.max() * 100:.1f} cm in one frame", "physics")
     if ratio < MIN_AREA_RATIO or ratio > 1 / MIN_AREA_RATIO:
         return Score(rid, 0.1, False, f"physics: object area changes x{ratio:.2f}", "physics")
     dest = intended_destination(rollout.proposal, scene)
-    details = {"moved_m": moved, "max_step_m": float(steps.max())}
+    details = {"moved_m": moved, "max_step_m": float(steps.max()), "path_source": path_source,
+               "flow_valid": flow.valid}
     if dest is None:
         return Score(rid, 0.3, True, "result: moved, but no target to check against", None, details)
     want = dest - p0
