@@ -53,3 +53,33 @@ def test_cli_help_and_bad_task():
                          text=True, timeout=120)
     assert bad.returncode == 2
     assert "unknown task 'juggling'; known tasks: ['block_stacking']" in bad.stderr
+
+
+@pytest.mark.slow
+def test_fast_turn_switches_to_hand_flow_and_executes(tmp_path, monkeypatch):
+    """A quarter turn done at ~60 degrees per frame: object flow breaks, the hand carries the step."""
+    from novaplan_core.planning import rule_planner
+
+    monkeypatch.setattr(
+        rule_planner, "action_text",
+        lambda o, t: f"Reach to the {o} block, grasp it from the top, lift it, rotate it a quarter turn, "
+                     f"move it above the {t} block, and lower until seated.",
+    )
+    task = make_task("block_stacking", 0)
+    world = SimWorld(0)
+    runner = EpisodeRunner(world, task, AutoSupervisor(), NovaPlanConfig(), runs_root=tmp_path, seed=0)
+    res = runner.run(max_steps=1)
+    assert res.error is None
+    log = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
+    switches = [e for e in log if e["kind"] == "flow_switch"]
+    executed = switches[-1]
+    assert executed["selected_flow"] == "hand"
+    assert executed["object_flow"]["max_rotation_deg"] > 45.0 or not executed["object_flow"]["valid"]
+    assert executed["hand_flow"]["valid"]
+    assert is_on(world, "blue", "red")  # ground truth: the turned block sits on the red one
+    # the gripper turned the block: the planned TCP yaw changes by about a quarter turn
+    wp = np.load(runner.log.dir / "step_001/trajectory.npz")["waypoints_world_tcp"]
+    R = wp[-4][:3, :3] @ wp[1][:3, :3].T  # release vs grasp
+    assert abs(np.degrees(np.arctan2(R[1, 0], R[0, 0]))) == pytest.approx(90.0, abs=20.0)
+    meta = json.loads((runner.log.dir / "step_001/execution_step/execution_step.json").read_text())
+    assert meta["selected_flow"] == "hand" and np.all(np.diff(meta["frame_indices"]) > 0)

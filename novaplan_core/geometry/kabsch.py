@@ -37,13 +37,14 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Kabsch over a batch: P, Q (B, k, 3) -> R (B, 3, 3), t (B, 3)."""
     cp, cq = P.mean(axis=1), Q.mean(axis=1)
-    H = np.einsum("bki,bkj->bij", P - cp[:, None], Q - cq[:, None])
+    H = np.matmul((P - cp[:, None]).transpose(0, 2, 1), Q - cq[:, None])
     U, _, Vt = np.linalg.svd(H)
-    det = np.linalg.det(np.einsum("bji,bkj->bik", Vt, U))
-    D = np.tile(np.eye(3), (len(P), 1, 1))
-    D[:, 2, 2] = np.where(det < 0, -1.0, 1.0)
-    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)
-    t = cq - np.einsum("bij,bj->bi", R, cp)
+    V = Vt.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    flip = np.linalg.det(np.matmul(V, Ut)) < 0
+    V[flip, :, 2] *= -1.0  # V diag(1, 1, -1): a proper rotation, not a reflection
+    R = np.matmul(V, Ut)
+    t = cq - np.matmul(R, cp[:, :, None])[:, :, 0]
     return R, t
 
 

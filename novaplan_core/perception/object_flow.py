@@ -250,7 +250,8 @@ def object_flow(
         # its frame-0 position, so per-step fit errors do not random-walk.
         anchored = good & ~np.isnan(X0[:, 0])
         if cfg.anchor_refinement and methods[-1].startswith("adjacent") and anchored.sum() >= cfg.min_points_for_rotation:
-            afit = ransac_kabsch(X0[anchored], P1[anchored], iterations=cfg.kabsch_ransac_iterations,
+            # mostly inliers by construction: a fifth of the hypotheses is plenty
+            afit = ransac_kabsch(X0[anchored], P1[anchored], iterations=max(50, cfg.kabsch_ransac_iterations // 5),
                                  threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng)
             if afit.inlier_ratio >= 0.5:
                 step, _ = _select_motion_model(X0[anchored][afit.inliers], P1[anchored][afit.inliers], afit)
