@@ -20,11 +20,11 @@ def _flow(step_angles_deg, visible_points: int = 60, seed: int = 0) -> ObjectFlo
     rng = np.random.default_rng(seed)
     P0 = rng.uniform(-0.025, 0.025, (80, 3)) + np.array([0.0, 0.0, 0.7])
     c = P0.mean(axis=0)
-    pts = [P0]
+    frames = [P0]
     for a in step_angles_deg:
         R = Rotation.from_rotvec([0.0, 0.0, np.radians(a)]).as_matrix()
-        pts.append((pts[-1] - c) @ R.T + c + [0.003, 0.0, 0.0])
-    pts = np.array(pts)
+        frames.append((frames[-1] - c) @ R.T + c + [0.003, 0.0, 0.0])
+    pts = np.array(frames)
     vis = np.zeros(pts.shape[:2], dtype=bool)
     vis[:, :visible_points] = True
     motion = rigid_motion_from_points(pts, vis, ObjectFlowConfig())
