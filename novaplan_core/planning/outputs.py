@@ -28,6 +28,9 @@ def write_execution_step(out_dir: Path, grounded: GroundedMotion, T_world_cam: n
         object_motion_relative_transforms=rel,
     )
     np.save(out_dir / "ee_trajectory_world.npy", grounded.Ts_world_tcp)
+    is_hand = grounded.flow_source == "hand"
+    if is_hand:  # the hand pose track the gripper follows, relative to the motion onset
+        np.savez(out_dir / "hand_poses.npz", T_camera_from_hand=grounded.Ts_motion_cam, frame_indices=idx)
     obj = grounded.switch_record["object_flow"]
     gaps = np.diff(idx).tolist()
     record = {
@@ -38,7 +41,8 @@ def write_execution_step(out_dir: Path, grounded: GroundedMotion, T_world_cam: n
         "frame_gaps": gaps,
         "transform_convention": TRANSFORM_CONVENTION,
         "flow_switch": grounded.switch_record,
-        "has_hand_poses": False,
+        "has_hand_poses": is_hand,
+        "artifact_paths": {"hand_poses": "hand_poses.npz"} if is_hand else {},
         "object_motion": {
             "valid": obj["valid"],
             "num_frames": int(len(obj["rotation_degrees"]) + 1),
