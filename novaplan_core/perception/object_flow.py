@@ -80,6 +80,45 @@ def lift_tracks(tracks: Tracks2D, depth_metric: np.ndarray, K: CameraIntrinsics)
     return pts, ok
 
 
+@dataclass(frozen=True)
+class _PairStep:
+    """One frame pair's motion estimate."""
+
+    step: np.ndarray
+    method: str
+    inlier_ratio: float
+    rmse_m: float
+    inliers: np.ndarray | None
+    """(k,) bool over the pair's points, when a RANSAC fit ran."""
+
+    @property
+    def rotation_deg(self) -> float:
+        return rotation_angle_deg(self.step[:3, :3])
+
+
+def _pair_step(P0: np.ndarray, P1: np.ndarray, pixel_motion: float | None, cfg: ObjectFlowConfig,
+               rng: np.random.Generator) -> _PairStep | None:
+    """Motion of one frame pair from its k corresponding 3D points; None when k < min_visible_points."""
+    k = len(P0)
+    if k < cfg.min_visible_points:
+        return None
+    if pixel_motion is not None and pixel_motion < cfg.static_px:
+        # The object's pixels did not move: keep its pose rather than integrate fit noise.
+        return _PairStep(np.eye(4), "static", 1.0, 0.0, None)
+    if pixel_motion is not None and k < cfg.min_points_for_rotation:
+        # Too few points to fix a rotation reliably: translate by the median 3D displacement.
+        step = np.eye(4)
+        step[:3, 3] = np.median(P1 - P0, axis=0)
+        rmse = float(np.sqrt(np.mean(np.sum((P0 + step[:3, 3] - P1) ** 2, axis=1))))
+        return _PairStep(step, "adjacent_translation", 1.0, rmse, None)
+    fit = ransac_kabsch(P0, P1, iterations=cfg.kabsch_ransac_iterations,
+                        threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng)
+    if pixel_motion is None:  # plain contract behaviour: every fitted rotation is kept
+        return _PairStep(fit.T, "adjacent_ransac", fit.inlier_ratio, fit.rmse_m, fit.inliers)
+    step, method = _select_motion_model(P0[fit.inliers], P1[fit.inliers], fit)
+    return _PairStep(step, method, fit.inlier_ratio, fit.rmse_m, fit.inliers)
+
+
 def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: ObjectFlowConfig) -> dict:
     """Compose adjacent-pair RANSAC-Kabsch fits into frame-0 -> t motions."""
     T = len(points)
@@ -88,9 +127,9 @@ def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: Objec
     methods, counts, ratios, rmses, rots, failed = ["identity"], [int(visible[0].sum())], [1.0], [0.0], [], []
     for t in range(1, T):
         both = visible[t - 1] & visible[t]
-        k = int(both.sum())
-        counts.append(k)
-        if k < cfg.min_visible_points:
+        counts.append(int(both.sum()))
+        pair = _pair_step(points[t - 1, both], points[t, both], None, cfg, rng)
+        if pair is None:
             Ts[t] = Ts[t - 1]
             methods.append("failed_reused_previous")
             ratios.append(0.0)
@@ -98,15 +137,11 @@ def rigid_motion_from_points(points: np.ndarray, visible: np.ndarray, cfg: Objec
             rots.append(0.0)
             failed.append(t)
             continue
-        fit = ransac_kabsch(
-            points[t - 1, both], points[t, both], iterations=cfg.kabsch_ransac_iterations,
-            threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng,
-        )
-        Ts[t] = fit.T @ Ts[t - 1]
-        methods.append("adjacent_ransac")
-        ratios.append(fit.inlier_ratio)
-        rmses.append(fit.rmse_m)
-        rots.append(rotation_angle_deg(fit.R))
+        Ts[t] = pair.step @ Ts[t - 1]
+        methods.append(pair.method)
+        ratios.append(pair.inlier_ratio)
+        rmses.append(pair.rmse_m)
+        rots.append(pair.rotation_deg)
     return dict(
         Ts_motion=Ts, methods=tuple(methods), valid_point_counts=tuple(counts), inlier_ratios=tuple(ratios),
         rmse_by_step=tuple(rmses), rotation_degrees=tuple(rots), failed_steps=tuple(failed),
@@ -208,44 +243,25 @@ def object_flow(
         good &= z > 0
         P1 = np.full((n, 3), np.nan)
         P1[good] = unproject(p1[good].astype(np.float64), z[good], K)
-        k = int(good.sum())
-        counts.append(k)
-        if k < cfg.min_visible_points:
+        counts.append(int(good.sum()))
+        pixel_motion = float(np.median(np.linalg.norm(p1[good] - uv[t - 1][good], axis=1))) if good.any() else 0.0
+        pair = _pair_step(pts[t - 1, good], P1[good], pixel_motion, cfg, rng)
+        if pair is None:
             Ts[t] = Ts[t - 1]
             methods.append("failed_reused_previous")
             ratios.append(0.0)
             rmses.append(float("nan"))
             rots.append(0.0)
             failed.append(t)
-        elif float(np.median(np.linalg.norm(p1[good] - uv[t - 1][good], axis=1))) < cfg.static_px:
-            # The object's pixels did not move: keep its pose rather than integrate fit noise.
-            Ts[t] = Ts[t - 1]
-            methods.append("static")
-            ratios.append(1.0)
-            rmses.append(0.0)
-            rots.append(0.0)
-        elif k < cfg.min_points_for_rotation:
-            # Too few points to fix a rotation reliably: translate by the median 3D displacement.
-            step = np.eye(4)
-            step[:3, 3] = np.median(P1[good] - pts[t - 1, good], axis=0)
-            Ts[t] = step @ Ts[t - 1]
-            methods.append("adjacent_translation")
-            ratios.append(1.0)
-            rmses.append(float(np.sqrt(np.mean(np.sum((pts[t - 1, good] + step[:3, 3] - P1[good]) ** 2, axis=1)))))
-            rots.append(0.0)
         else:
-            fit = ransac_kabsch(
-                pts[t - 1, good], P1[good], iterations=cfg.kabsch_ransac_iterations,
-                threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng,
-            )
-            step, method = _select_motion_model(pts[t - 1, good][fit.inliers], P1[good][fit.inliers], fit)
-            Ts[t] = step @ Ts[t - 1]
-            methods.append(method)
-            ratios.append(fit.inlier_ratio)
-            rmses.append(fit.rmse_m)
-            rots.append(rotation_angle_deg(step[:3, :3]))
-            idx = np.flatnonzero(good)
-            good[idx[~fit.inliers]] = False
+            Ts[t] = pair.step @ Ts[t - 1]
+            methods.append(pair.method)
+            ratios.append(pair.inlier_ratio)
+            rmses.append(pair.rmse_m)
+            rots.append(pair.rotation_deg)
+            if pair.inliers is not None:
+                idx = np.flatnonzero(good)
+                good[idx[~pair.inliers]] = False
         # Drift correction: re-fit frame 0 -> t directly on every point that still has
         # its frame-0 position, so per-step fit errors do not random-walk.
         anchored = good & ~np.isnan(X0[:, 0])

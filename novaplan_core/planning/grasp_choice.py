@@ -11,7 +11,7 @@ from novaplan_core.errors import GraspError, IKError
 from novaplan_core.grasping.grasp_set import GraspSet
 from novaplan_core.grasping.proposer import AntipodalGraspProposer
 from novaplan_core.grasping.selection import GraspSelection, select_grasp
-from novaplan_core.grasping.top_grasp import Grasp
+from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
@@ -89,6 +89,11 @@ def choose_grasp(
             grasp=Grasp(T_world_tcp=T, width_m=g.width_m, confidence=float(sel.scores[idx])),
             candidates=cands, selection=sel, method="hand_guided" if contact_points is not None else "proposer",
         )
+    if contact_points is None:
+        # Nothing the proposer offered is reachable: a plain top-down grasp on the cloud
+        # (still subject to the motion's safety check like any other).
+        g = top_down_grasp(obj.points, max_width_m=cfg.grasp.max_opening_m, x_ref=x_ref)
+        return GraspChoice(grasp=g, candidates=cands, selection=sel, method="top_down_fallback")
     raise GraspError(
         f"none of the top {REACH_TRIES} of {len(cands)} grasp candidates is reachable "
         f"(filters: {sel.counts})"
