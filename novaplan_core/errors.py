@@ -51,3 +51,19 @@ class BackendError(NovaPlanError):
 
 class BackendTimeout(BackendError):
     """A model backend did not answer in time."""
+
+
+class BackendUnavailable(BackendError):
+    """A model backend cannot be reached (connection refused, DNS, closed socket)."""
+
+
+class BackendContractError(BackendError):
+    """A backend speaks another (e.g. older) version of its contract than this client."""
+
+
+class BackendPayloadError(BackendError):
+    """A backend answered with a payload that does not match its contract."""
+
+
+class BackendJobNotFound(BackendError):
+    """A backend does not know the job id it was asked about."""
