@@ -420,6 +420,8 @@ class EpisodeRunner:
                 t = time.time()
                 result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=self._pacer(step))
                 timing["execute_s"] = time.time() - t
+                np.savez(self.log.step_dir(step) / "executed.npz", t=result.t_log, q=result.q_log,
+                         completed=result.completed, stopped=result.stopped)
                 self._emit("executed", step, {"completed": result.completed, "stopped": result.stopped,
                                               "duration_s": result.duration_s,
                                               "final_tcp_error_m": result.final_tcp_error_m})
