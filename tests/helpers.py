@@ -8,7 +8,7 @@ from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal
 
-CLEAN = FlawRates(wrong_placement=0.0, incomplete=0.0, no_motion=0.0)
+CLEAN = FlawRates.none()
 
 
 def stacking_proposal(obj: str = "blue", target: str = "red") -> Proposal:

@@ -21,21 +21,21 @@ def _score(flaws: FlawRates, seed: int):
 
 
 def test_clean_rollout_passes_the_result_check():
-    r, _, s = _score(FlawRates(0, 0, 0), seed=11)
+    r, _, s = _score(FlawRates.none(), seed=11)
     assert r.sidecar["flaw"] is None
     assert s.success and 0.3 <= s.score <= 1.0, s.reason
     assert s.details["final_error_m"] < 0.02
 
 
 def test_no_motion_scores_zero():
-    r, _, s = _score(FlawRates(0, 0, 1.0), seed=12)
+    r, _, s = _score(FlawRates.only("no_motion"), seed=12)
     assert r.sidecar["flaw"] == "no_motion"
     assert s.score == 0.0 and s.failed_check == "target"
 
 
-@pytest.mark.parametrize("flaw,rates", [("wrong_placement", FlawRates(1.0, 0, 0)), ("incomplete", FlawRates(0, 1.0, 0))])
-def test_misplaced_or_incomplete_scores_at_most_02(flaw, rates):
-    r, _, s = _score(rates, seed=13)
+@pytest.mark.parametrize("flaw", ["wrong_placement", "incomplete", "wrong_direction"])
+def test_misplaced_or_incomplete_scores_at_most_02(flaw):
+    r, _, s = _score(FlawRates.only(flaw), seed=13)
     assert r.sidecar["flaw"] == flaw
     assert s.score <= 0.2 and not s.success
     assert s.failed_check in ("motion", "result")

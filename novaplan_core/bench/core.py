@@ -65,7 +65,7 @@ def run_core_benchmark(repeats: int = 5, seed: int = 0, progress: Callable[[str]
     say = progress or (lambda _m: None)
     cfg = NovaPlanConfig()
     world = SimWorld(seed)
-    video = SimVideoModel(world, FlawRates(0.0, 0.0, 0.0))
+    video = SimVideoModel(world, FlawRates.none())
     obs = world.observe()
     proposal = Proposal(
         action="Reach to the blue block, grasp it from the top, lift it, move it above the red block, "

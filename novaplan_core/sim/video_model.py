@@ -15,12 +15,12 @@ to ``Rollout.sidecar``, which the pipeline never reads; tests and benchmarks do.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from novaplan_core.errors import ConfigError
+from novaplan_core.sim.flaws import FlawRates, add_depth_artifacts, draw_flaw
 from novaplan_core.sim.hand import FINGERTIP_IDS, HandState, add_hand_to_scene, hand_joints_local
 from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE
 from novaplan_core.sim.world import SimWorld
@@ -48,18 +48,6 @@ def parse_pick_place(action: str, track_object: str) -> tuple[str, str | None]:
     colours = [m.group(1).lower() for m in _COLOR_RE.finditer(action)]
     targets = [c for c in colours if c != obj.group(1).lower()]
     return obj.group(1).lower(), (targets[0] if targets else None)
-
-
-@dataclass(frozen=True)
-class FlawRates:
-    """Per-rollout probabilities of a flawed imagination (the rest are clean)."""
-
-    wrong_placement: float = 0.10
-    """The object ends 4-8 cm away from the intended place."""
-    incomplete: float = 0.07
-    """The hand stops half way and sets the object down on the table."""
-    no_motion: float = 0.05
-    """The hand reaches and leaves; the object never moves."""
 
 
 TIP_RADIUS_M = 0.0085
@@ -145,17 +133,26 @@ class SimVideoModel:
             p_goal = p_start + np.array([0.0, 0.0, 0.0])
             yaw_goal = yaw0
 
-        flaw = None
-        u = rng.uniform()
-        if u < self.flaws.wrong_placement:
-            flaw = "wrong_placement"
+        flaw = draw_flaw(rng, self.flaws)
+        moved = obj
+        if flaw == "wrong_placement":
             ang = rng.uniform(0, 2 * np.pi)
             p_goal = np.array([*(p_goal[:2] + rng.uniform(0.04, 0.08) * np.array([np.cos(ang), np.sin(ang)])), BLOCK_SIZE / 2])
-        elif u < self.flaws.wrong_placement + self.flaws.incomplete:
-            flaw = "incomplete"
+        elif flaw == "incomplete":
             p_goal = np.array([*(0.5 * (p_start[:2] + p_goal[:2])), BLOCK_SIZE / 2])
-        elif u < self.flaws.wrong_placement + self.flaws.incomplete + self.flaws.no_motion:
-            flaw = "no_motion"
+        elif flaw == "wrong_direction":
+            away = p_start[:2] - 0.6 * (p_goal[:2] - p_start[:2])
+            p_goal = np.array([*np.clip(away, [0.3, -0.3], [0.7, 0.3]), BLOCK_SIZE / 2])
+        elif flaw == "wrong_object":
+            others = [n[len("block_"):] for n in scene.block_qpos_adr if n[len("block_"):] not in (obj, target)]
+            if others:
+                moved = str(rng.choice(others))
+                adr = scene.block_qpos_adr[f"block_{moved}"]
+                p_start = d.qpos[adr:adr + 3].copy()
+                q_start = d.qpos[adr + 3:adr + 7].copy()
+                yaw0 = 2.0 * np.arctan2(q_start[3], q_start[0])
+            else:
+                flaw = None
         if flaw != "wrong_placement":
             p_goal = p_goal + np.array([*rng.normal(0.0, 0.003, 2), 0.0])
 
@@ -171,7 +168,7 @@ class SimVideoModel:
         yaw_goal_eff = yaw_goal if flaw is None else yaw0 + rng.normal(0, np.radians(10))
         # A requested turn is done by a quick twist of the wrist mid-transport, at
         # 50-70 degrees per frame: the fast rotations object flow cannot follow.
-        spin = np.radians(requested_turn_deg(proposal.action))
+        spin = np.radians(requested_turn_deg(proposal.action) or (90.0 * rng.choice([-1, 1]) if flaw == "large_rotation" else 0.0))
         spin_rate = np.radians(rng.uniform(50.0, 70.0))
         spin_mid = 0.5 * (t_grasp + t_place)
         spin_frames = int(np.ceil(abs(spin) / spin_rate)) if spin else 0
@@ -191,6 +188,10 @@ class SimVideoModel:
         # which the camera sees best, in view.
         yaw_hand0 = min((yaw0 + q * np.pi / 2 for q in range(4)),
                         key=lambda a: abs(float(np.arctan2(np.sin(a), np.cos(a)))))
+        # Teleport: from a mid-transport frame on, the transport clock jumps ahead.
+        t_jump = int(rng.integers(t_grasp + 4, max(t_grasp + 5, t_place - 6))) if flaw == "teleport" else T
+        jump = max(3, int(round(0.35 * (t_place - t_grasp))))
+        t_vanish = int(rng.integers(t_grasp + 4, max(t_grasp + 5, t_place - 2))) if flaw == "vanish" else T
         obj_pos = np.zeros((T, 3))
         obj_yaw = np.zeros(T)
         grasp_pts = np.zeros((T, 3))
@@ -202,7 +203,8 @@ class SimVideoModel:
                 p, yaw = p_start, yaw0
             elif k <= t_place:
                 # One smooth transport: min-jerk progress along the line, an arch on top.
-                m = float(_min_jerk(np.array((k - t_grasp) / max(1, t_place - t_grasp))))
+                kk = min(t_place, k + jump) if k >= t_jump else k
+                m = float(_min_jerk(np.array((kk - t_grasp) / max(1, t_place - t_grasp))))
                 p = p_start + (p_goal - p_start) * m
                 p = p + np.array([0.0, 0.0, (carry_top - max(p_start[2], p_goal[2]) + abs(p_goal[2] - p_start[2]))
                                   * np.sqrt(max(0.0, np.sin(np.pi * m)))])
@@ -238,13 +240,21 @@ class SimVideoModel:
             if flaw == "no_motion" and t_grasp < k:
                 s = (k - t_grasp) / max(1, T - 1 - t_grasp)
                 g, grip = _interp(grasp_c, hand_exit, s), 0.15
+            if flaw == "floating_hand" and t_reach < k <= t_release:
+                g = g + np.array([0.0, 0.0, 0.06])
+            if flaw == "occlusion" and t_grasp < k <= t_place:
+                # the hand slides round to the camera-facing side of the object
+                to_cam = self.world.scene.T_world_cam[:3, 3] - p
+                to_cam[2] = 0.0
+                g = g + 0.06 * to_cam / max(1e-9, float(np.linalg.norm(to_cam))) + np.array([0.0, 0.0, -0.02])
             grasp_pts[k], grips[k] = g, grip
 
         frames = np.zeros((T, *self._shape(), 3), dtype=np.uint8)
         depth_true = np.zeros((T, *self._shape()), dtype=np.float32)
         hands: list[np.ndarray | None] = []
         for k in range(T):
-            d.qpos[adr:adr + 3] = obj_pos[k]
+            # a vanished object is moved out of the camera's view for rendering only
+            d.qpos[adr:adr + 3] = obj_pos[k] if k < t_vanish else obj_pos[k] + np.array([0.0, 0.0, -5.0])
             d.qpos[adr + 3:adr + 7] = _yaw_quat(obj_yaw[k])
             mujoco.mj_kinematics(self.world.model, d)
             mujoco.mj_camlight(self.world.model, d)
@@ -265,11 +275,16 @@ class SimVideoModel:
         s_aff = rng.uniform(0.6, 1.6)
         t_aff = rng.uniform(-0.2, 0.2)
         far = np.where(depth_true > 0, depth_true, 8.0)
-        depth_gen = (far - t_aff) / s_aff + rng.normal(0.0, 0.001, far.shape)
+        depth_gen = ((far - t_aff) / s_aff + rng.normal(0.0, 0.001, far.shape)).astype(np.float32)
+        artifacts = add_depth_artifacts(depth_gen, rng, self.flaws)
         sidecar = {
             "object": obj,
             "target": target,
             "flaw": flaw,
+            "moved_object": moved if flaw != "no_motion" else None,
+            "depth_artifacts": artifacts,
+            "vanish_frame": t_vanish if flaw == "vanish" else None,
+            "teleport_frame": t_jump if flaw == "teleport" else None,
             "depth_affine": {"s": float(s_aff), "t": float(t_aff)},
             "object_positions_world": obj_pos.tolist(),
             "object_yaw_rad": obj_yaw.tolist(),
