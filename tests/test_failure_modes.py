@@ -1,5 +1,7 @@
 """Each simulated failure mode produces, in the pixels, what its label says."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -26,7 +28,7 @@ def _generate(scene, flaw: str, seed: int = 21):
     world, obs = scene
     video = SimVideoModel(world, FlawRates.only(flaw))
     r = video.generate(world.copy_data(), stacking_proposal(), seed=seed)
-    assert r.sidecar["flaw"] == flaw
+    assert r.sidecar is not None and r.sidecar["flaw"] == flaw
     return r, obs
 
 
@@ -103,8 +105,7 @@ def test_floating_hand_does_not_touch_and_occlusion_covers(scene):
 
 def test_depth_artifacts_holes_and_flying_pixels(scene):
     world, obs = scene
-    video = SimVideoModel(world, FlawRates.none().__class__(**{**FlawRates.none().__dict__, "depth_holes": 1.0,
-                                                               "flying_pixels": True}))
+    video = SimVideoModel(world, dataclasses.replace(FlawRates.none(), depth_holes=1.0, flying_pixels=True))
     r = video.generate(world.copy_data(), stacking_proposal(), seed=3)
     assert r.sidecar["depth_artifacts"]["holes"] >= 2
     assert np.isnan(r.depth[0]).sum() > 100
