@@ -53,8 +53,9 @@ def perceived_on(upper: PerceivedObject, lower: PerceivedObject) -> bool:
     uu0, _, uu1, uv1 = upper.bbox_px
     lu0, lv0, lu1, lv1 = lower.bbox_px
     overlap = max(0, min(uu1, lu1) - max(uu0, lu0)) / max(1, min(uu1 - uu0, lu1 - lu0))
-    # the upper silhouette ends in the upper half of the lower one (its top face hides behind)
-    touching = lv0 - STACK_TOUCH_PX <= uv1 <= (lv0 + lv1) / 2
+    # the upper silhouette ends over the lower one, above its bottom quarter (a block set
+    # down toward the camera hides more of the one below it)
+    touching = lv0 - STACK_TOUCH_PX <= uv1 <= lv0 + 0.75 * (lv1 - lv0)
     return bool(overlap >= STACK_OVERLAP and touching)
 
 

@@ -1,0 +1,1 @@
+"""In-process fakes of external services (GraspGen ZMQ server, robot controller file handoff)."""
