@@ -93,6 +93,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.repeats < 5:
             raise NovaPlanError(f"--repeats={args.repeats}: medians need at least 5 repetitions")
         result = run_core_benchmark(repeats=args.repeats, seed=args.seed, progress=_progress)
+    elif args.suite == "world":
+        from novaplan_core.bench.world import run_world_benchmark
+
+        if args.repeats < 5 or args.groups < 1:
+            raise NovaPlanError(f"--repeats={args.repeats} (>= 5) and --groups={args.groups} (>= 1) are required")
+        result = run_world_benchmark(repeats=args.repeats, groups=args.groups, seed=args.seed, progress=_progress)
     else:  # argparse restricts the choices
         raise NovaPlanError(f"unknown benchmark suite {args.suite!r}")
     if args.json:
@@ -130,9 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
     con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core"], help="core: the grounding stages on one rendered rollout")
+    bench.add_argument("suite", choices=["core", "world"],
+                       help="core: the grounding stages on one rendered rollout; world: simulated video "
+                            "generation speed and the scorer's precision at 1")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
+    bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
     bench.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     bench.set_defaults(func=cmd_bench)
     return p

@@ -27,6 +27,22 @@ class Observation:
     time_s: float = 0.0
     """Simulation (or wall) time of capture, seconds."""
 
+    def resized(self, width: int, height: int) -> Observation:
+        """The same observation at another resolution (area-averaged RGB, nearest depth, scaled intrinsics)."""
+        import cv2
+
+        from novaplan_core.sim.scene import CameraIntrinsics
+
+        K = self.intrinsics
+        sx, sy = width / K.width, height / K.height
+        K2 = CameraIntrinsics(fx=K.fx * sx, fy=K.fy * sy, cx=(K.cx + 0.5) * sx - 0.5, cy=(K.cy + 0.5) * sy - 0.5,
+                              width=width, height=height)
+        return Observation(
+            rgb=cv2.resize(self.rgb, (width, height), interpolation=cv2.INTER_AREA),
+            depth=cv2.resize(self.depth, (width, height), interpolation=cv2.INTER_NEAREST),
+            intrinsics=K2, T_world_cam=self.T_world_cam, q=self.q, gripper=self.gripper, time_s=self.time_s,
+        )
+
 
 @dataclass(frozen=True)
 class Proposal:

@@ -22,6 +22,7 @@ import numpy as np
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.flaws import FlawRates, add_depth_artifacts, draw_flaw
 from novaplan_core.sim.hand import FINGERTIP_IDS, HandState, add_hand_to_scene, hand_joints_local
+from novaplan_core.sim.render import RGBDCamera
 from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal, Rollout
@@ -72,9 +73,20 @@ class SimVideoModel:
 
     name = "sim"
 
-    def __init__(self, world: SimWorld, flaw_rates: FlawRates | None = None):
+    def __init__(self, world: SimWorld, flaw_rates: FlawRates | None = None, resolution: tuple[int, int] | None = None):
+        """Args:
+            world: the live world whose scene is imagined.
+            flaw_rates: failure-mode mix (default: the documented default mix).
+            resolution: (width, height) of the videos; default the camera's 640x480. Other
+                sizes render through their own camera with proportionally scaled intrinsics.
+        """
         self.world = world
         self.flaws = flaw_rates or FlawRates()
+        K = world.scene.intrinsics
+        self.resolution = resolution or (K.width, K.height)
+        self._camera = None
+        if self.resolution != (K.width, K.height):
+            self._camera = RGBDCamera(world.model, world.scene.camera_id, *self.resolution)
         self._data = mujoco.MjData(world.model)
         # Contact anchor: the mean of the four finger tips of the closed hand. The hand is
         # placed so these tips rest on the side face they wrap (their capsule surfaces touch it).
@@ -267,10 +279,10 @@ class SimVideoModel:
                 def draw_hand(sc: mujoco.MjvScene, j: np.ndarray = joints) -> None:
                     add_hand_to_scene(sc, j, scale)
 
-                frames[k], depth_true[k] = self.world.render(d, draw_hand)
+                frames[k], depth_true[k] = self._render(d, draw_hand)
             else:
                 hands.append(None)
-                frames[k], depth_true[k] = self.world.render(d)
+                frames[k], depth_true[k] = self._render(d)
 
         s_aff = rng.uniform(0.6, 1.6)
         t_aff = rng.uniform(-0.2, 0.2)
@@ -298,5 +310,10 @@ class SimVideoModel:
         )
 
     def _shape(self) -> tuple[int, int]:
-        i = self.world.scene.intrinsics
-        return (i.height, i.width)
+        return (self.resolution[1], self.resolution[0])
+
+    def _render(self, d: mujoco.MjData, extra=None) -> tuple[np.ndarray, np.ndarray]:
+        if self._camera is None:
+            return self.world.render(d, extra)
+        with self.world.lock:
+            return self._camera.render(d, extra)
