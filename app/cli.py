@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from novaplan_core.backends.registry import ROLE_CHOICES, help_text, make_grasp_proposer
 from novaplan_core.config import NovaPlanConfig, PlannerConfig
 from novaplan_core.errors import NovaPlanError
 
@@ -42,6 +43,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
     world: SimWorld | None = None
     episodes = []
+    proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
     for k in range(args.episodes):
         seed = args.seed + k
         task = make_task(args.task, seed)
@@ -51,7 +53,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             _progress(f"  ep {k + 1}: {msg}")
 
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
-                               progress=progress)
+                               progress=progress, grasp_proposer=proposer)
         res = runner.run()
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
@@ -72,8 +74,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_console(args: argparse.Namespace) -> int:
     from app.console import ConsoleApp
 
-    app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=_config(args),
-                     runs_root=Path(args.runs_dir))
+    cfg = _config(args)
+    proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
+    app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
+                     runs_root=Path(args.runs_dir), grasp_proposer=proposer)
     app.start()
     _progress(f"NovaPlan console on http://{args.host}:{args.port} (Ctrl-C to quit)")
     try:
@@ -123,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--runs-dir", default="runs", help="where episode run directories are written (default: runs)")
         sp.add_argument("--rollouts", type=int, default=None,
                         help=f"L, rollouts per proposal (default {PlannerConfig.rollouts_per_proposal})")
+        sp.add_argument("--grasp", choices=sorted(ROLE_CHOICES["grasp"]), default="sim",
+                        help="grasp proposer: " + help_text("grasp"))
 
     run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)")
     common(run)

@@ -83,3 +83,33 @@ def test_fast_turn_switches_to_hand_flow_and_executes(tmp_path, monkeypatch):
     assert abs(np.degrees(np.arctan2(R[1, 0], R[0, 0]))) == pytest.approx(90.0, abs=20.0)
     meta = json.loads((runner.log.dir / "step_001/execution_step/execution_step.json").read_text())
     assert meta["selected_flow"] == "hand" and np.all(np.diff(meta["frame_indices"]) > 0)
+
+
+@pytest.mark.slow
+def test_step_with_graspgen_backend_against_its_fake_server(tmp_path, monkeypatch):
+    """--grasp graspgen: the step's grasp comes over ZMQ from a GraspGen-protocol server."""
+    from novaplan_core.backends.registry import make_grasp_proposer
+    from tests.fakes.graspgen_fake import FakeGraspGenServer
+
+    with FakeGraspGenServer(lifetime_s=120.0) as server:
+        monkeypatch.setenv("NOVAPLAN_GRASPGEN_ENDPOINT", server.endpoint)
+        cfg = NovaPlanConfig()
+        proposer = make_grasp_proposer("graspgen", cfg.grasp)
+        task = make_task("block_stacking", 1)
+        world = SimWorld(1)
+        runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=tmp_path, seed=1,
+                               grasp_proposer=proposer)
+        res = runner.run(max_steps=1)
+        infers = [r for r in server.requests if r.get("action") == "infer"]
+    assert res.error is None
+    assert infers, "no grasp request reached the GraspGen server"
+    assert is_on(world, "blue", "red")
+    log = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
+    grasp = next(e for e in log if e["kind"] == "grasp")
+    assert grasp["method"] in ("proposer", "top_down_fallback")
+
+
+def test_unknown_grasp_backend_is_a_clear_error():
+    out = subprocess.run([sys.executable, "-m", "app.cli", "run", "--grasp", "dexnet"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "invalid choice: 'dexnet'" in out.stderr and "graspgen" in out.stderr

@@ -56,6 +56,7 @@ class ConsoleApp:
             operator presses "Start episode" (or call ``start_episode``).
         realtime_factor: 1 paces robot motion to wall-clock time so the operator can
             watch it and E-STOP it; 0 runs the physics as fast as it goes.
+        grasp_proposer: grasp backend for the episode (None: the built-in sampler).
     """
 
     def __init__(
@@ -69,8 +70,10 @@ class ConsoleApp:
         runs_root: Path = Path("runs"),
         autostart: bool = True,
         realtime_factor: float = 1.0,
+        grasp_proposer: object = None,
     ):
         self._realtime_factor = realtime_factor
+        self._grasp_proposer = grasp_proposer
         self._host = host
         self._port = port
         self._task_name = task_name
@@ -189,6 +192,7 @@ class ConsoleApp:
                 seed=self._seed,
                 listeners=[self._on_event],
                 realtime_factor=self._realtime_factor,
+                grasp_proposer=self._grasp_proposer,
             )
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()

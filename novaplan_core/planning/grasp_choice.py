@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +57,7 @@ def _wrist_friendly(T: np.ndarray, x_ref: np.ndarray | None) -> np.ndarray:
 def choose_grasp(
     obs: Observation, obj: PerceivedObject, cfg: NovaPlanConfig, kin: Fr3Kinematics, *,
     x_ref: np.ndarray | None = None, contact_points: np.ndarray | None = None, seed: int = 0,
+    proposer: Any = None,
 ) -> GraspChoice:
     """Best reachable grasp: N candidates -> hand contact, collision and support filters -> IK check.
 
@@ -66,10 +68,15 @@ def choose_grasp(
         kin: arm kinematics for the reachability check.
         x_ref: preferred closing axis (keeps the wrist mid-range).
         contact_points: (K, 3) human fingertip contacts, world frame (hand flow), or None.
-        seed: sampling seed.
+        seed: sampling seed (the built-in proposer).
+        proposer: any grasp proposer with ``propose(points, num_candidates=...)`` (e.g. the
+            GraspGen client); default the built-in antipodal sampler.
     """
-    proposer = AntipodalGraspProposer.from_config(cfg.grasp)
-    cands = proposer.propose(obj.points, num_candidates=cfg.grasp.num_candidates, rng=seed)
+    if proposer is None:
+        cands = AntipodalGraspProposer.from_config(cfg.grasp).propose(
+            obj.points, num_candidates=cfg.grasp.num_candidates, rng=seed)
+    else:
+        cands = proposer.propose(obj.points, num_candidates=cfg.grasp.num_candidates)
     scene = scene_points_without(obs, obj)
     sel = select_grasp(cands, obj.points, scene, cfg.grasp, contact_points=contact_points)
     order = np.argsort(-sel.scores)

@@ -13,6 +13,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -122,10 +123,12 @@ class EpisodeRunner:
         self, world: SimWorld, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
+        grasp_proposer: Any = None,
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
                 to wall-clock time so an operator can watch and stop it (the console).
+            grasp_proposer: grasp backend (see ``backends.registry``); default the built-in sampler.
         """
         self.world = world
         self.task = task
@@ -140,6 +143,7 @@ class EpisodeRunner:
         self.controller = SimArmController(world.scene, world.data, self.kin)
         self.video = SimVideoModel(world)
         self.hand_estimator = SimHandEstimator()
+        self.grasp_proposer = grasp_proposer
         self.planner = RulePlanner(task.goal)
         self.episode_id = new_episode_id(task.name, seed)
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
@@ -302,11 +306,12 @@ class EpisodeRunner:
         if selected == "hand" and hand is not None:
             contact = contact_points_world(hand, obs.T_world_cam, motion_onset(analysis, hand))
             choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
-                                  seed=chosen.seed)
+                                  seed=chosen.seed, proposer=self.grasp_proposer)
             grounded = ground_hand_flow(analysis, hand, obs, target, self.cfg, choice.grasp, record,
                                         T_world_park=park, support=support)
         else:
-            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, seed=chosen.seed)
+            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, seed=chosen.seed,
+                                  proposer=self.grasp_proposer)
             grounded = ground_object_flow(analysis, obs, target, self.cfg, choice.grasp, T_world_park=park,
                                           support=support, switch_record=record)
         self.log.event("grasp", step, method=choice.method, T_world_tcp=choice.grasp.T_world_tcp,

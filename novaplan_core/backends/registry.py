@@ -1,0 +1,41 @@
+"""Per-role backend selection by name: "sim" (the embedded simulated world) or a real service."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from novaplan_core.config import GraspConfig
+from novaplan_core.errors import ConfigError
+
+ROLE_CHOICES: dict[str, dict[str, str]] = {
+    "grasp": {
+        "sim": "antipodal sampling on the object's point cloud (offline)",
+        "graspgen": "GraspGen's ZMQ server at $NOVAPLAN_GRASPGEN_ENDPOINT (default tcp://127.0.0.1:5556)",
+    },
+}
+"""Role -> backend name -> what it is, for ``--help`` and error messages."""
+
+
+def _check(role: str, name: str) -> None:
+    choices = ROLE_CHOICES.get(role)
+    if choices is None:
+        raise ConfigError(f"unknown role {role!r}; roles: {sorted(ROLE_CHOICES)}")
+    if name not in choices:
+        raise ConfigError(f"unknown {role} backend {name!r}; choose one of {sorted(choices)}")
+
+
+def make_grasp_proposer(name: str, cfg: GraspConfig) -> Any:
+    """A grasp proposer with ``propose(object_points, num_candidates=...) -> GraspSet``."""
+    _check("grasp", name)
+    if name == "graspgen":
+        from novaplan_core.backends.graspgen_zmq import GraspGenZMQClient
+
+        return GraspGenZMQClient(tcp_offset_m=cfg.tcp_offset_m, num_grasps=cfg.num_candidates)
+    from novaplan_core.grasping.proposer import AntipodalGraspProposer
+
+    return AntipodalGraspProposer.from_config(cfg)
+
+
+def help_text(role: str) -> str:
+    """One line per backend of a role, for argparse help."""
+    return "; ".join(f"{k}: {v}" for k, v in ROLE_CHOICES[role].items())
