@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from novaplan_core.backends.registry import ROLE_CHOICES, help_text, make_grasp_proposer
+from novaplan_core.backends.registry import ROLE_CHOICES, help_text, make_grasp_proposer, make_imaginer
 from novaplan_core.config import NovaPlanConfig, PlannerConfig
 from novaplan_core.errors import NovaPlanError
 
@@ -30,6 +30,10 @@ def _config(args: argparse.Namespace) -> NovaPlanConfig:
         **{k: v for k, v in {"rollouts_per_proposal": args.rollouts}.items() if v is not None},
     )
     return dataclasses.replace(cfg, planner=planner)
+
+
+def _depth_choice(args: argparse.Namespace) -> str:
+    return args.depth or ("sim" if args.video == "sim" else "novaplan")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -53,7 +57,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             _progress(f"  ep {k + 1}: {msg}")
 
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
-                               progress=progress, grasp_proposer=proposer)
+                               progress=progress, grasp_proposer=proposer,
+                               imaginer=make_imaginer(args.video, _depth_choice(args), world))
         res = runner.run()
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
@@ -76,6 +81,9 @@ def cmd_console(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
+    if args.video != "sim":
+        raise NovaPlanError(f"--video {args.video}: the console runs the simulated video model only, so far; "
+                            "use it with `novaplan run`")
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer)
     app.start()
@@ -129,6 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"L, rollouts per proposal (default {PlannerConfig.rollouts_per_proposal})")
         sp.add_argument("--grasp", choices=sorted(ROLE_CHOICES["grasp"]), default="sim",
                         help="grasp proposer: " + help_text("grasp"))
+        sp.add_argument("--video", choices=sorted(ROLE_CHOICES["video"]), default="sim",
+                        help="video model: " + help_text("video"))
+        sp.add_argument("--depth", choices=sorted(ROLE_CHOICES["depth"]), default=None,
+                        help="depth of generated videos: " + help_text("depth")
+                             + " (default: sim with --video sim, else novaplan)")
 
     run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)")
     common(run)

@@ -39,6 +39,7 @@ from novaplan_core.planning.grasp_choice import choose_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
 from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
 from novaplan_core.planning.images import grid_image
+from novaplan_core.planning.imagination import Imaginer, SimImaginer
 from novaplan_core.planning.outputs import write_execution_step
 from novaplan_core.planning.rule_planner import FINISH, RulePlanner
 from novaplan_core.planning.scorer import score_rollout
@@ -123,12 +124,14 @@ class EpisodeRunner:
         self, world: SimWorld, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
-        grasp_proposer: Any = None,
+        grasp_proposer: Any = None, imaginer: Imaginer | None = None,
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
                 to wall-clock time so an operator can watch and stop it (the console).
             grasp_proposer: grasp backend (see ``backends.registry``); default the built-in sampler.
+            imaginer: where rollouts come from (see ``planning.imagination``); default the
+                simulated video model.
         """
         self.world = world
         self.task = task
@@ -141,7 +144,7 @@ class EpisodeRunner:
         self.realtime_factor = realtime_factor
         self.kin = Fr3Kinematics(world.model)
         self.controller = SimArmController(world.scene, world.data, self.kin)
-        self.video = SimVideoModel(world)
+        self.imaginer: Imaginer = imaginer or SimImaginer(SimVideoModel(world))
         self.hand_estimator = SimHandEstimator()
         self.grasp_proposer = grasp_proposer
         self.planner = RulePlanner(task.goal)
@@ -200,9 +203,9 @@ class EpisodeRunner:
             self._check_stop()
             self.progress(f"step {step}: generating rollout {i + 1}/{L}")
             t0 = time.perf_counter()
-            r = self.video.generate(
-                state, proposal, seed=first_seed + i, num_frames=self.cfg.planner.num_frames,
-                rollout_id=i, fps=self.cfg.planner.fps,
+            r = self.imaginer.imagine(
+                obs, state, proposal, first_seed + i, num_frames=self.cfg.planner.num_frames,
+                fps=self.cfg.planner.fps, rollout_id=i,
             )
             t1 = time.perf_counter()
             self._emit("rollout_generated", step, None, index=i, total=L)
@@ -274,9 +277,9 @@ class EpisodeRunner:
     def _ground(self, step: int, obs: Observation, proposal: Proposal, chosen: Rollout) -> tuple[RolloutAnalysis, GroundedMotion]:
         """Re-ground: imagine the chosen rollout again from the live observation, then ground it."""
         t0 = time.perf_counter()
-        live = self.video.generate(
-            self.world.copy_data(), proposal, seed=chosen.seed, num_frames=self.cfg.planner.num_frames,
-            rollout_id=chosen.rollout_id, fps=self.cfg.planner.fps,
+        live = self.imaginer.imagine(
+            obs, self.world.copy_data(), proposal, chosen.seed, num_frames=self.cfg.planner.num_frames,
+            fps=self.cfg.planner.fps, rollout_id=chosen.rollout_id,
         )
         self._stage_s["regenerate_s"] = time.perf_counter() - t0
         analysis = analyze_rollout(live, obs, self.cfg)
@@ -288,7 +291,8 @@ class EpisodeRunner:
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta)
         hand: HandFlowResult | None = None
-        if evaluation["should_switch_to_hand"] or not evaluation["valid"]:
+        simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
+        if (evaluation["should_switch_to_hand"] or not evaluation["valid"]) and simulated_hand:
             est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
             track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
             hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand)
