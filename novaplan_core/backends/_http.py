@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import time
 from collections.abc import Callable, Collection
@@ -96,6 +97,36 @@ class PollPolicy:
     def max_polls(self) -> int:
         """Upper bound on status requests: every poll but the last sleeps >= ``initial_s``."""
         return int(math.ceil(self.max_wait_s / self.initial_s)) + 2
+
+
+class JobServicePolicies:
+    """Poll and retry policies from a job-service client's settings (mixed into its dataclass).
+
+    The client has ``poll_initial_s``, ``poll_max_s``, ``max_wait_s``, ``retries`` and
+    ``retry_backoff_s`` fields.
+    """
+
+    poll_initial_s: float
+    poll_max_s: float
+    max_wait_s: float
+    retries: int
+    retry_backoff_s: float
+
+    def _poll_policy(self) -> PollPolicy:
+        return PollPolicy(initial_s=self.poll_initial_s, max_s=self.poll_max_s, max_wait_s=self.max_wait_s)
+
+    def _retry_policy(self) -> RetryPolicy:
+        return RetryPolicy(retries=self.retries, backoff_s=self.retry_backoff_s,
+                           backoff_max_s=max(4.0, self.retry_backoff_s))
+
+
+def first_env(*names: str) -> str | None:
+    """The first of these environment variables that is set and not blank."""
+    for name in names:
+        value = os.environ.get(name, "").strip()
+        if value:
+            return value
+    return None
 
 
 def check_timeout(name: str, value: float) -> None:

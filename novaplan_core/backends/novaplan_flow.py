@@ -23,8 +23,7 @@ import numpy as np
 
 from novaplan_core.backends import media
 from novaplan_core.backends._http import (
-    PollPolicy,
-    RetryPolicy,
+    JobServicePolicies,
     check_timeout,
     join_url,
     json_object,
@@ -72,7 +71,7 @@ class FlowResult:
 
 
 @dataclass(frozen=True)
-class NovaPlanObjectFlowClient:
+class NovaPlanObjectFlowClient(JobServicePolicies):
     """HTTP client of the NovaPlan object-flow service.
 
     Attributes:
@@ -104,13 +103,6 @@ class NovaPlanObjectFlowClient:
             raise ConfigError(f"fps={self.fps!r} must be > 0")
         self._poll_policy()
         self._retry_policy()
-
-    def _poll_policy(self) -> PollPolicy:
-        return PollPolicy(initial_s=self.poll_initial_s, max_s=self.poll_max_s, max_wait_s=self.max_wait_s)
-
-    def _retry_policy(self) -> RetryPolicy:
-        return RetryPolicy(retries=self.retries, backoff_s=self.retry_backoff_s,
-                           backoff_max_s=max(4.0, self.retry_backoff_s))
 
     def estimate_depth(self, frames: np.ndarray, depth_prior_m: np.ndarray, intrinsics: CameraIntrinsics,
                        progress: ProgressCallback | None = None) -> np.ndarray:

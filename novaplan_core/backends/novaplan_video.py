@@ -27,8 +27,7 @@ import numpy as np
 
 from novaplan_core.backends import media
 from novaplan_core.backends._http import (
-    PollPolicy,
-    RetryPolicy,
+    JobServicePolicies,
     check_timeout,
     join_url,
     json_object,
@@ -60,7 +59,7 @@ class _Output:
 
 
 @dataclass(frozen=True)
-class NovaPlanVideoClient:
+class NovaPlanVideoClient(JobServicePolicies):
     """HTTP client of the NovaPlan video service, implementing ``VideoModel``.
 
     Attributes:
@@ -92,13 +91,6 @@ class NovaPlanVideoClient:
         check_timeout("timeout_s", self.timeout_s)
         self._poll_policy()
         self._retry_policy()
-
-    def _poll_policy(self) -> PollPolicy:
-        return PollPolicy(initial_s=self.poll_initial_s, max_s=self.poll_max_s, max_wait_s=self.max_wait_s)
-
-    def _retry_policy(self) -> RetryPolicy:
-        return RetryPolicy(retries=self.retries, backoff_s=self.retry_backoff_s,
-                           backoff_max_s=max(4.0, self.retry_backoff_s))
 
     def _url(self, path: str) -> str:
         return join_url(str(self.base_url), path)

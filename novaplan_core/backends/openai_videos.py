@@ -19,7 +19,6 @@ from __future__ import annotations
 import base64
 import logging
 import math
-import os
 import tempfile
 import time
 import warnings
@@ -31,6 +30,7 @@ import httpx
 import numpy as np
 import openai
 
+from novaplan_core.backends._http import first_env
 from novaplan_core.backends.openai_vlm import map_openai_error
 from novaplan_core.backends.protocols import GeneratedVideo, ProgressCallback, VideoRequest
 from novaplan_core.errors import (
@@ -47,14 +47,6 @@ DEFAULT_MODEL = "Wan-AI/Wan2.2-TI2V-5B-Diffusers"
 _WAITING = {"queued", "in_progress", "processing", "pending", "running"}
 _DONE = {"completed", "succeeded"}
 _FAILED = {"failed", "cancelled", "canceled", "error", "expired"}
-
-
-def _env(*names: str) -> str | None:
-    for name in names:
-        value = os.environ.get(name, "").strip()
-        if value:
-            return value
-    return None
 
 
 @dataclass(frozen=True)
@@ -233,13 +225,13 @@ class OpenAIVideosClient:
 
     def __init__(self, base_url: str | None = None, model: str | None = None, api_key: str | None = None,
                  poll_interval_s: float = 1.0, max_wait_s: float = 900.0, **settings: Any):
-        url = base_url or _env("NOVAPLAN_VIDEOS_BASE_URL")
+        url = base_url or first_env("NOVAPLAN_VIDEOS_BASE_URL")
         if not url:
             raise ConfigError("no Videos API URL: pass base_url= or set NOVAPLAN_VIDEOS_BASE_URL "
                               "(e.g. http://127.0.0.1:8091/v1 for vLLM-Omni)")
         self.config = OpenAIVideosConfig(
-            base_url=url.rstrip("/"), model=model or _env("NOVAPLAN_VIDEOS_MODEL") or DEFAULT_MODEL,
-            api_key=api_key or _env("NOVAPLAN_VIDEOS_API_KEY", "OPENAI_API_KEY") or "EMPTY",
+            base_url=url.rstrip("/"), model=model or first_env("NOVAPLAN_VIDEOS_MODEL") or DEFAULT_MODEL,
+            api_key=api_key or first_env("NOVAPLAN_VIDEOS_API_KEY", "OPENAI_API_KEY") or "EMPTY",
             poll_interval_s=float(poll_interval_s), max_wait_s=float(max_wait_s), **settings)
         cfg = self.config
         for key in ("poll_interval_s", "max_poll_interval_s", "max_wait_s", "request_timeout_s"):

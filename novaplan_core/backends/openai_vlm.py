@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 import openai
 
+from novaplan_core.backends._http import first_env
 from novaplan_core.backends.schemas import validate_against
 from novaplan_core.errors import (
     BackendError,
@@ -43,14 +43,6 @@ DEFAULT_SYSTEM = (
 RESPONSE_FORMATS = ("json_object", "json_schema", "none")
 _FENCE = re.compile(r"^\s*```[A-Za-z0-9_-]*\s*\n?(.*?)\n?\s*```\s*$", re.DOTALL)
 _THINK = re.compile(r"<think>.*?</think>", re.DOTALL)
-
-
-def _env(*names: str) -> str | None:
-    for name in names:
-        value = os.environ.get(name, "").strip()
-        if value:
-            return value
-    return None
 
 
 @dataclass(frozen=True)
@@ -81,11 +73,11 @@ class OpenAIVLMConfig:
             ConfigError: no model given or in ``NOVAPLAN_VLM_MODEL``; timeout <= 0; retries < 0;
                 unknown response format.
         """
-        model = model or _env("NOVAPLAN_VLM_MODEL")
+        model = model or first_env("NOVAPLAN_VLM_MODEL")
         if not model:
             raise ConfigError("no VLM model: pass model= or set NOVAPLAN_VLM_MODEL (e.g. Qwen/Qwen2.5-VL-7B-Instruct)")
-        cfg = cls(model=model, base_url=base_url or _env("NOVAPLAN_VLM_BASE_URL", "OPENAI_BASE_URL"),
-                  api_key=api_key or _env("NOVAPLAN_VLM_API_KEY", "OPENAI_API_KEY") or "EMPTY", **settings)
+        cfg = cls(model=model, base_url=base_url or first_env("NOVAPLAN_VLM_BASE_URL", "OPENAI_BASE_URL"),
+                  api_key=api_key or first_env("NOVAPLAN_VLM_API_KEY", "OPENAI_API_KEY") or "EMPTY", **settings)
         if not cfg.timeout_s > 0:
             raise ConfigError(f"VLM timeout_s must be > 0 seconds, got {cfg.timeout_s!r}")
         if cfg.max_retries < 0:
