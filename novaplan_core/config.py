@@ -78,8 +78,6 @@ class ObjectFlowConfig:
     """Median track displacement below which a frame pair counts as static (pose kept), pixels."""
     anchor_refinement: bool = True
     """Re-fit each frame's motion directly against frame 0 on points that keep their frame-0 position."""
-    min_motion_px: float = 3.0
-    """Median track displacement below which the object counts as not moved, pixels."""
     seed: int = 0
     """RNG seed for keypoint sampling and RANSAC."""
 

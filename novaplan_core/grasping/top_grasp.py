@@ -1,4 +1,4 @@
-"""A top-down parallel-jaw grasp from an object's point cloud (the v0 grasp proposer).
+"""A top-down parallel-jaw grasp from an object's point cloud: the fallback when no proposed grasp is reachable.
 
 Convention (GraspGen's): the gripper frame's +Z is the approach direction, +X the
 closing direction, origin at the TCP between the pads.

@@ -13,7 +13,7 @@ import numpy as np
 
 from novaplan_core.config import ObjectFlowConfig
 from novaplan_core.geometry.kabsch import ransac_kabsch, rotation_angle_deg
-from novaplan_core.perception.pointcloud import project, sample_depth, sample_depth_median, unproject
+from novaplan_core.perception.pointcloud import project, sample_depth_median, unproject
 from novaplan_core.perception.tracking import Tracks2D, lk_step, on_mask, sample_keypoints
 from novaplan_core.sim.scene import CameraIntrinsics
 
@@ -65,19 +65,6 @@ class ObjectFlow:
             "rmse_by_step": [float(x) for x in self.rmse_by_step],
             "failed_frames": list(self.failed_steps),
         }
-
-
-def lift_tracks(tracks: Tracks2D, depth_metric: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """(T, N, 3) camera-frame points and (T, N) validity from 2D tracks and metric depth (T, H, W)."""
-    T, n, _ = tracks.uv.shape
-    pts = np.full((T, n, 3), np.nan)
-    ok = np.zeros((T, n), dtype=bool)
-    for t in range(T):
-        z = sample_depth(depth_metric[t], tracks.uv[t].astype(np.float64))
-        good = tracks.visible[t] & (z > 0) & np.isfinite(z)
-        pts[t, good] = unproject(tracks.uv[t][good].astype(np.float64), z[good], K)
-        ok[t] = good
-    return pts, ok
 
 
 @dataclass(frozen=True)
@@ -293,9 +280,3 @@ def object_flow(
         valid_point_counts=tuple(counts), inlier_ratios=tuple(ratios), rmse_by_step=tuple(rmses),
         rotation_degrees=tuple(rots), failed_steps=tuple(failed),
     )
-
-
-def object_moved_px(tracks: Tracks2D) -> float:
-    """Median 2D displacement from the first frame to the last visible position, pixels."""
-    d = np.linalg.norm(tracks.uv[-1] - tracks.uv[0], axis=1)
-    return float(np.median(d)) if d.size else 0.0

@@ -20,17 +20,6 @@ def project(points: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
     return np.stack([K.fx * points[:, 0] / z + K.cx, K.fy * points[:, 1] / z + K.cy], axis=1)
 
 
-def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Nearest-pixel depth at (N, 2) pixel positions; 0 outside the image."""
-    h, w = depth.shape
-    u = np.rint(uv[:, 0]).astype(int)
-    v = np.rint(uv[:, 1]).astype(int)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    out = np.zeros(len(uv), dtype=np.float64)
-    out[inside] = depth[v[inside], u[inside]]
-    return out
-
-
 def sample_depth_median(depth: np.ndarray, uv: np.ndarray, mask: np.ndarray, radius: int = 2) -> np.ndarray:
     """Median depth over the (2r+1)^2 window around each pixel, using only pixels in ``mask``.
 

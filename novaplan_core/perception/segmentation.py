@@ -41,11 +41,6 @@ def colour_mask(rgb: np.ndarray, colour: str, *, clean_px: int = 2) -> np.ndarra
     return mask > 0
 
 
-def object_mask(rgb: np.ndarray, name: str) -> np.ndarray:
-    """Mask of the named object (by its colour)."""
-    return colour_mask(rgb, colour_of(name))
-
-
 def masks_video(frames: np.ndarray, name: str) -> np.ndarray:
     """(T, H, W) bool masks of the named object in every frame."""
     c = colour_of(name)

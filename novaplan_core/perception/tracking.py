@@ -67,27 +67,3 @@ def on_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
     out = np.zeros(len(uv), dtype=bool)
     out[inside] = mask[v[inside], u[inside]]
     return out
-
-
-def track_points(frames: np.ndarray, points0: np.ndarray, cfg: ObjectFlowConfig, masks: np.ndarray | None = None) -> Tracks2D:
-    """Track ``points0`` (N, 2) from frame 0 through ``frames`` (T, H, W, 3) uint8 RGB.
-
-    A point stays visible while every frame pair passes the forward-backward
-    check (and, if ``masks`` (T, H, W) are given, while it stays on the object);
-    once lost it is not recovered here (object flow re-acquires lost points by
-    reprojecting them with the fitted rigid motion).
-    """
-    T = len(frames)
-    n = len(points0)
-    uv = np.zeros((T, n, 2), dtype=np.float32)
-    vis = np.zeros((T, n), dtype=bool)
-    uv[0], vis[0] = points0, True
-    grays = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
-    for t in range(1, T):
-        p1, ok = lk_step(grays[t - 1], grays[t], uv[t - 1], cfg)
-        ok &= vis[t - 1]
-        if masks is not None:
-            ok &= on_mask(masks[t], p1)
-        uv[t] = np.where(ok[:, None], p1, uv[t - 1])
-        vis[t] = ok
-    return Tracks2D(uv=uv, visible=vis)
