@@ -20,7 +20,8 @@ import mujoco
 import numpy as np
 
 from novaplan_core.errors import ConfigError
-from novaplan_core.sim.flaws import FlawRates, add_depth_artifacts, draw_flaw
+from novaplan_core.sim.depth_estimator import SimDepthEstimator
+from novaplan_core.sim.flaws import FlawRates, draw_flaw
 from novaplan_core.sim.hand import FINGERTIP_IDS, HandState, add_hand_to_scene, hand_joints_local
 from novaplan_core.sim.render import RGBDCamera
 from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE
@@ -88,6 +89,7 @@ class SimVideoModel:
         if self.resolution != (K.width, K.height):
             self._camera = RGBDCamera(world.model, world.scene.camera_id, *self.resolution)
         self._data = mujoco.MjData(world.model)
+        self.depth_estimator = SimDepthEstimator(rates=self.flaws)
         # Contact anchor: the mean of the four finger tips of the closed hand. The hand is
         # placed so these tips rest on the side face they wrap (their capsule surfaces touch it).
         closed = hand_joints_local(1.0)
@@ -284,20 +286,16 @@ class SimVideoModel:
                 hands.append(None)
                 frames[k], depth_true[k] = self._render(d)
 
-        s_aff = rng.uniform(0.6, 1.6)
-        t_aff = rng.uniform(-0.2, 0.2)
-        far = np.where(depth_true > 0, depth_true, 8.0)
-        depth_gen = ((far - t_aff) / s_aff + rng.normal(0.0, 0.001, far.shape)).astype(np.float32)
-        artifacts = add_depth_artifacts(depth_gen, rng, self.flaws)
+        est = self.depth_estimator.estimate(depth_true, rng)
         sidecar = {
             "object": obj,
             "target": target,
             "flaw": flaw,
             "moved_object": moved if flaw != "no_motion" else None,
-            "depth_artifacts": artifacts,
+            "depth_artifacts": est.artifacts,
             "vanish_frame": t_vanish if flaw == "vanish" else None,
             "teleport_frame": t_jump if flaw == "teleport" else None,
-            "depth_affine": {"s": float(s_aff), "t": float(t_aff)},
+            "depth_affine": est.affine,
             "object_positions_world": obj_pos.tolist(),
             "object_yaw_rad": obj_yaw.tolist(),
             "hand_scale": float(scale),
@@ -306,7 +304,7 @@ class SimVideoModel:
         }
         return Rollout(
             rollout_id=rollout_id, proposal=proposal, seed=seed, frames=frames,
-            depth=depth_gen.astype(np.float32), fps=fps, backend=self.name, sidecar=sidecar,
+            depth=est.depth, fps=fps, backend=self.name, sidecar=sidecar,
         )
 
     def _shape(self) -> tuple[int, int]:
