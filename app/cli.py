@@ -14,7 +14,15 @@ import time
 from pathlib import Path
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from novaplan_core.backends.registry import ROLE_CHOICES, help_text, make_grasp_proposer, make_imaginer
+from novaplan_core.backends.registry import (
+    REAL_MODELS_HELP,
+    ROLE_CHOICES,
+    help_text,
+    make_grasp_proposer,
+    make_hand_estimator,
+    make_imaginer,
+    make_robot_factory,
+)
 from novaplan_core.config import NovaPlanConfig, PlannerConfig
 from novaplan_core.errors import NovaPlanError
 
@@ -36,6 +44,25 @@ def _depth_choice(args: argparse.Namespace) -> str:
     return args.depth or ("sim" if args.video == "sim" else "novaplan")
 
 
+def _hand_choice(args: argparse.Namespace) -> str:
+    hand = args.hand or ("sim" if args.video == "sim" else "novaplan")
+    if hand == "sim" and args.video != "sim":
+        raise NovaPlanError(f"--hand sim reads the simulated video's hand; with --video {args.video} use --hand novaplan")
+    return hand
+
+
+def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> dict:
+    """EpisodeRunner keyword arguments for the roles chosen on the command line."""
+    from novaplan_core.sim.scene import camera_pose
+
+    return {
+        "grasp_proposer": make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None,
+        "imaginer": make_imaginer(args.video, _depth_choice(args), world),
+        "hand_estimator": make_hand_estimator(_hand_choice(args)),
+        "robot_factory": make_robot_factory(args.robot, args.handoff_dir, args.handoff_wait, camera_pose()),
+    }
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.world import SimWorld
@@ -47,7 +74,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
     world: SimWorld | None = None
     episodes = []
-    proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
     for k in range(args.episodes):
         seed = args.seed + k
         task = make_task(args.task, seed)
@@ -57,8 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             _progress(f"  ep {k + 1}: {msg}")
 
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
-                               progress=progress, grasp_proposer=proposer,
-                               imaginer=make_imaginer(args.video, _depth_choice(args), world))
+                               progress=progress, **_backends(args, cfg, world))
         res = runner.run()
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
@@ -81,9 +106,10 @@ def cmd_console(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
-    if args.video != "sim":
-        raise NovaPlanError(f"--video {args.video}: the console runs the simulated video model only, so far; "
-                            "use it with `novaplan run`")
+    for role in ("video", "robot"):
+        if getattr(args, role) != "sim":
+            raise NovaPlanError(f"--{role} {getattr(args, role)}: the console drives the simulated world only, so far; "
+                                "use real backends with `novaplan run`")
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer)
     app.start()
@@ -122,7 +148,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="novaplan",
+        prog="novaplan", epilog=REAL_MODELS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="NovaPlan operator console and core: closed-loop video-language planning, "
                     "grounded on a simulated Franka FR3 (offline, CPU only).",
     )
@@ -142,8 +168,19 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--depth", choices=sorted(ROLE_CHOICES["depth"]), default=None,
                         help="depth of generated videos: " + help_text("depth")
                              + " (default: sim with --video sim, else novaplan)")
+        sp.add_argument("--hand", choices=sorted(ROLE_CHOICES["hand"]), default=None,
+                        help="hand estimator for hand flow: " + help_text("hand")
+                             + " (default: sim with --video sim, else novaplan)")
+        sp.add_argument("--robot", choices=sorted(ROLE_CHOICES["robot"]), default="sim",
+                        help="robot that executes: " + help_text("robot"))
+        sp.add_argument("--handoff-dir", default=None,
+                        help="--robot handoff: observation inbox root (NovaPlan's --observation_dir; "
+                             "default <run>/external_observations)")
+        sp.add_argument("--handoff-wait", type=float, default=600.0,
+                        help="--robot handoff: seconds to wait for the robot's READY per step (default 600)")
 
-    run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)")
+    run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)",
+                         epilog=REAL_MODELS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(run)
     run.add_argument("--episodes", type=int, default=1, help="number of episodes (seeds seed, seed+1, ...)")
     run.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")

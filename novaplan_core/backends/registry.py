@@ -17,6 +17,17 @@ ROLE_CHOICES: dict[str, dict[str, str]] = {
         "sim": "the simulated video model's own relative depth (only with --video sim)",
         "novaplan": "NovaPlan's object-flow service at $NOVAPLAN_OBJECT_FLOW_SERVER_URL (default :7001)",
     },
+    "hand": {
+        "sim": "the simulated HaMeR-like estimator (reads the simulated video's hand; only with --video sim)",
+        "novaplan": "NovaPlan's hand-flow (HaMeR) service at $NOVAPLAN_HAND_FLOW_SERVER_URL "
+                    "(default http://127.0.0.1:8080/predict)",
+    },
+    "robot": {
+        "sim": "the simulated FR3 (offline)",
+        "handoff": "an external controller through NovaPlan's file handoff: each validated step's "
+                   "relative_ee_transforms go to <run>/step_NNN/observation_request.json and the robot answers "
+                   "with an RGB-D bundle + READY in --handoff-dir (the simulated FR3 mirrors the motion)",
+    },
     "grasp": {
         "sim": "antipodal sampling on the object's point cloud (offline)",
         "graspgen": "GraspGen's ZMQ server at $NOVAPLAN_GRASPGEN_ENDPOINT (default tcp://127.0.0.1:5556)",
@@ -69,6 +80,58 @@ def make_imaginer(video: str, depth: str, world: Any) -> Any:
 
         model = OpenAIVideosClient()
     return ServiceImaginer(model, NovaPlanObjectFlowClient())
+
+
+def make_hand_estimator(name: str) -> Any:
+    """The hand estimator for hand flow: None selects the simulated one (the loop reads the sim hand)."""
+    _check("hand", name)
+    if name == "sim":
+        return None
+    from novaplan_core.backends.novaplan_hand import NovaPlanHandFlowClient
+
+    return NovaPlanHandFlowClient()
+
+
+def make_robot_factory(name: str, handoff_dir: str | None, wait_s: float, T_world_cam: Any) -> Any:
+    """The execution backend as ``factory(run_dir) -> robot``: None is the simulated FR3.
+
+    The file handoff writes its requests inside each episode's run directory, so the
+    robot is built once that directory exists.
+    """
+    _check("robot", name)
+    if name == "sim":
+        if handoff_dir is not None:
+            raise ConfigError("--handoff-dir goes with --robot handoff")
+        return None
+    from novaplan_core.backends.file_handoff import FileHandoffRobot
+
+    if not wait_s > 0:
+        raise ConfigError(f"--handoff-wait={wait_s} s: the loop needs the robot's observation to continue; "
+                          "give the longest a step may take, > 0 s")
+
+    def factory(run_dir: Any) -> FileHandoffRobot:
+        return FileHandoffRobot(handoff_dir, run_dir, wait_s, T_world_cam=T_world_cam)
+
+    return factory
+
+
+REAL_MODELS_HELP = """\
+pointing each role at a real model (all offline-simulated by default):
+  video    --video novaplan   NOVAPLAN_VIDEO_SERVER_URL=http://host:7000 (NovaPlan video service; /health
+                              must report contract_version >= 3)
+           --video openai     NOVAPLAN_VIDEOS_BASE_URL=http://host:8000/v1, NOVAPLAN_VIDEOS_MODEL=<served
+                              model, e.g. Wan 2.2 I2V under vLLM-Omni>, NOVAPLAN_VIDEOS_API_KEY (or OPENAI_API_KEY)
+  depth    --depth novaplan   NOVAPLAN_OBJECT_FLOW_SERVER_URL=http://host:7001 (relative video depth, then
+                              calibrated against the sensor here)
+  hand     --hand novaplan    NOVAPLAN_HAND_FLOW_SERVER_URL=http://host:8080/predict (HaMeR hand meshes)
+  grasp    --grasp graspgen   NOVAPLAN_GRASPGEN_ENDPOINT=tcp://host:5556 (GraspGen ZMQ server)
+  planner  --vlm openai       NOVAPLAN_VLM_BASE_URL (or OPENAI_BASE_URL), NOVAPLAN_VLM_MODEL,
+                              NOVAPLAN_VLM_API_KEY (or OPENAI_API_KEY): any OpenAI-compatible chat
+                              endpoint with image input (OpenAI, vLLM, Ollama)
+  robot    --robot handoff    --handoff-dir DIR --handoff-wait S: NovaPlan's file handoff to an external
+                              FR3 controller (request in <run>/step_NNN/, bundle + READY in DIR/step_NNN/)
+"""
+"""Epilog of ``novaplan --help``: one line per role and the environment it reads."""
 
 
 def help_text(role: str) -> str:

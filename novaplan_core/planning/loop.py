@@ -31,6 +31,7 @@ from novaplan_core.errors import (
     UnsafeTrajectory,
 )
 from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
+from novaplan_core.perception.hand_frames import hand_track_from_frames
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
 from novaplan_core.perception.scene_state import perceive_blocks
@@ -125,6 +126,7 @@ class EpisodeRunner:
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
         grasp_proposer: Any = None, imaginer: Imaginer | None = None,
+        hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
@@ -132,6 +134,12 @@ class EpisodeRunner:
             grasp_proposer: grasp backend (see ``backends.registry``); default the built-in sampler.
             imaginer: where rollouts come from (see ``planning.imagination``); default the
                 simulated video model.
+            hand_estimator: a ``HandEstimator`` backend (NovaPlan's hand-flow service) for hand
+                flow; None uses the simulated estimator on simulated videos.
+            robot_factory: ``factory(run_dir) -> robot`` for an external robot (the file handoff):
+                each validated step is mirrored on the simulated FR3 and handed to that robot,
+                whose returned RGB-D observation is what the loop perceives next. None: the
+                simulated FR3 alone.
         """
         self.world = world
         self.task = task
@@ -147,9 +155,12 @@ class EpisodeRunner:
         self.imaginer: Imaginer = imaginer or SimImaginer(SimVideoModel(world))
         self.hand_estimator = SimHandEstimator()
         self.grasp_proposer = grasp_proposer
+        self.hand_backend = hand_estimator
         self.planner = RulePlanner(task.goal)
         self.episode_id = new_episode_id(task.name, seed)
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
+        self.robot = robot_factory(self.log.dir) if robot_factory is not None else None
+        self._external_obs: Observation | None = None
         self.timings: list[StepTiming] = []
         self._stage_s: dict[str, float] = {"generate_s": 0.0, "score_s": 0.0}
 
@@ -292,9 +303,13 @@ class EpisodeRunner:
         evaluation = object_flow_evaluation(analysis.flow, theta)
         hand: HandFlowResult | None = None
         simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
-        if (evaluation["should_switch_to_hand"] or not evaluation["valid"]) and simulated_hand:
-            est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
-            track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
+        if (evaluation["should_switch_to_hand"] or not evaluation["valid"]) and (
+                simulated_hand or self.hand_backend is not None):
+            if self.hand_backend is not None:
+                track = hand_track_from_frames(self.hand_backend.estimate(live.frames, obs.intrinsics), len(live.frames))
+            else:
+                est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
+                track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
             hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand)
         record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
         selected = record["selected_flow"]
@@ -363,6 +378,21 @@ class EpisodeRunner:
                    traj=traj, safety=report)
         return traj, report
 
+    def _hand_off(self, step: int, grounded: GroundedMotion) -> Observation:
+        """Give the validated step to the external robot and wait for its observation."""
+        robot = self.robot
+        assert robot is not None
+        self.progress(f"step {step}: handed to the external robot ({robot.name}); waiting for its observation")
+        ext = robot.execute(step, grounded.relative_ee_transforms, grounded.frame_indices)
+        req = getattr(robot, "last_request", None)
+        self._emit("handoff", step, {"robot": robot.name,
+                                     "request": str(req.request_path) if req is not None else None,
+                                     "request_id": req.request_id if req is not None else None,
+                                     "image_size": [int(ext.rgb.shape[1]), int(ext.rgb.shape[0])],
+                                     "has_depth": bool(np.any(ext.depth > 0))})
+        self._external_obs = ext
+        return ext
+
     # -- episode ------------------------------------------------------------------------------
     def run(self, max_steps: int | None = None) -> EpisodeResult:
         """Run the episode to the goal, an abort or an error; ``max_steps`` caps the executed steps."""
@@ -379,7 +409,7 @@ class EpisodeRunner:
             while step < max_steps:
                 step += 1
                 self._check_stop()
-                obs = self.world.observe()
+                obs = self._external_obs if self._external_obs is not None else self.world.observe()
                 self.log.write_image(step, "start.png", obs.rgb)
                 self._emit("observation", step, {"time_s": obs.time_s, "q": obs.q}, obs=obs)
                 proposal = self.planner.propose(obs)
@@ -437,6 +467,8 @@ class EpisodeRunner:
                 self._check_stop()
                 t = time.time()
                 after = self.world.observe()
+                if self.robot is not None:
+                    after = self._hand_off(step, grounded)
                 self.log.write_image(step, "after.png", after.rgb)
                 verdict: Verdict = verify_step(after, proposal, analysis, obs)
                 timing["verify_s"] = time.time() - t
