@@ -53,6 +53,7 @@ def _hand_choice(args: argparse.Namespace) -> str:
 
 def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> dict:
     """EpisodeRunner keyword arguments for the roles chosen on the command line."""
+    from novaplan_core.sim.injection import parse_injections
     from novaplan_core.sim.scene import camera_pose
 
     return {
@@ -60,6 +61,7 @@ def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> d
         "imaginer": make_imaginer(args.video, _depth_choice(args), world),
         "hand_estimator": make_hand_estimator(_hand_choice(args)),
         "robot_factory": make_robot_factory(args.robot, args.handoff_dir, args.handoff_wait, camera_pose()),
+        "injections": parse_injections(args.inject),
     }
 
 
@@ -173,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
                              + " (default: sim with --video sim, else novaplan)")
         sp.add_argument("--robot", choices=sorted(ROLE_CHOICES["robot"]), default="sim",
                         help="robot that executes: " + help_text("robot"))
+        sp.add_argument("--inject", action="append", default=[], metavar="KIND@STEP",
+                        help="inject a failure into the simulated world for a recovery demo: slip@STEP (the "
+                             "carried object slides out of the gripper), misplace@STEP (knocked off its place "
+                             "after release), jam@STEP (left tilted on the rim of its support); repeatable")
         sp.add_argument("--handoff-dir", default=None,
                         help="--robot handoff: observation inbox root (NovaPlan's --observation_dir; "
                              "default <run>/external_observations)")

@@ -52,6 +52,7 @@ from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajec
 from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
 from novaplan_core.sim.fr3 import HOME_QPOS
 from novaplan_core.sim.hand_estimator import SimHandEstimator
+from novaplan_core.sim.injection import Injection, Injector
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
@@ -102,12 +103,17 @@ class EpisodeResult:
     dir: str
     error: str | None = None
     timings: tuple[StepTiming, ...] = ()
+    recoveries_succeeded: int = 0
+    """Recovery steps (a step after a failed one) whose verification passed."""
+    executed_steps: int = 0
+    """Steps executed, recoveries included."""
 
     def to_json(self) -> dict:
         return {
             "episode_id": self.episode_id, "success": self.success, "steps_completed": self.steps_completed,
-            "steps_total": self.steps_total, "recoveries": self.recoveries, "wall_s": round(self.wall_s, 2),
-            "dir": self.dir,
+            "steps_total": self.steps_total, "recoveries": self.recoveries,
+            "recoveries_succeeded": self.recoveries_succeeded, "executed_steps": self.executed_steps,
+            "wall_s": round(self.wall_s, 2), "dir": self.dir,
         }
 
 
@@ -127,6 +133,7 @@ class EpisodeRunner:
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
         grasp_proposer: Any = None, imaginer: Imaginer | None = None,
         hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
+        injections: tuple[Injection, ...] = (),
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
@@ -140,6 +147,8 @@ class EpisodeRunner:
                 each validated step is mirrored on the simulated FR3 and handed to that robot,
                 whose returned RGB-D observation is what the loop perceives next. None: the
                 simulated FR3 alone.
+            injections: failures to inject into the simulated world (``sim.injection``), for
+                recovery demos; the critic has to notice them from the camera.
         """
         self.world = world
         self.task = task
@@ -161,6 +170,7 @@ class EpisodeRunner:
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
         self.robot = robot_factory(self.log.dir) if robot_factory is not None else None
         self._external_obs: Observation | None = None
+        self.injector = Injector(world, tuple(injections), seed=seed) if injections else None
         self.timings: list[StepTiming] = []
         self._stage_s: dict[str, float] = {"generate_s": 0.0, "score_s": 0.0}
 
@@ -378,6 +388,31 @@ class EpisodeRunner:
                    traj=traj, safety=report)
         return traj, report
 
+    def _execute(self, step: int, proposal: Proposal, traj: JointTrajectory) -> Any:
+        """Run the validated trajectory on the simulated FR3, with any failure injected at this step."""
+        pace = self._pacer(step)
+        inj = self.injector
+        if inj is None or inj.at(step) is None:
+            return self.controller.execute(traj, stop_event=self.stop_event, on_tick=pace)
+        body = f"block_{colour_of(proposal.track_object)}"
+        support = f"block_{colour_of(proposal.target_object)}" if proposal.target_object else None
+        inj.begin_step(step, body)
+
+        def tick(t_sim: float) -> None:
+            fired = inj.on_tick(self.controller)
+            if fired is not None:
+                self._emit("injected", step, fired)
+            pace(t_sim)
+
+        try:
+            result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=tick)
+        finally:
+            inj.end_step()
+        after = inj.after_step(step, body, support)
+        if after is not None:
+            self._emit("injected", step, after)
+        return result
+
     def _hand_off(self, step: int, grounded: GroundedMotion) -> Observation:
         """Give the validated step to the external robot and wait for its observation."""
         robot = self.robot
@@ -401,6 +436,7 @@ class EpisodeRunner:
         self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name, goal=self.task.goal,
                        seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
         steps_done, recoveries, error, success = 0, 0, None, False
+        recovered, executed = 0, 0
         budget = self.task.steps_total + self.cfg.planner.max_recovery_attempts
         max_steps = budget if max_steps is None else min(max_steps, budget)
         step = 0
@@ -457,7 +493,7 @@ class EpisodeRunner:
                     raise UnsafeTrajectory("; ".join(report.violations))
                 self.progress(f"step {step}: executing {traj.duration:.1f} s of motion")
                 t = time.time()
-                result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=self._pacer(step))
+                result = self._execute(step, proposal, traj)
                 timing["execute_s"] = time.time() - t
                 np.savez(self.log.step_dir(step) / "executed.npz", t=result.t_log, q=result.q_log,
                          completed=result.completed, stopped=result.stopped)
@@ -478,6 +514,9 @@ class EpisodeRunner:
                            success=verdict.success, reason=verdict.reason)
                 self.timings.append(StepTiming(**timing))
                 self.log.event("timing", step, **timing)
+                executed += 1
+                if last_failed and verdict.success:
+                    recovered += 1
                 last_failed = not verdict.success
                 steps_done = truth
                 self._emit("step_done", step, {"success": verdict.success}, success=verdict.success)
@@ -495,6 +534,7 @@ class EpisodeRunner:
         res = EpisodeResult(
             episode_id=self.episode_id, success=success, steps_completed=steps_done,
             steps_total=self.task.steps_total, recoveries=recoveries, wall_s=wall, dir=str(self.log.dir),
+            recoveries_succeeded=recovered, executed_steps=executed,
             error=error, timings=tuple(self.timings),
         )
         self._emit("episode_done", step, {**res.to_json(), "error": error}, success=success, steps_completed=steps_done)

@@ -66,6 +66,8 @@ class SimArmController:
     """Runs trajectories on the MuJoCo FR3 by stepping ``data`` in the calling thread."""
 
     def __init__(self, scene: SceneModel, data: mujoco.MjData, kin: Fr3Kinematics) -> None:
+        self.grip_override: float | None = None
+        """When set, the finger servos get this half-opening (m) whatever the trajectory says (fault injection)."""
         """Bind the controller to a scene, its live ``MjData`` and the arm kinematics."""
         self.scene = scene
         self.model = scene.model
@@ -119,7 +121,7 @@ class SimArmController:
         kd = 2.0 * np.sqrt(self.kp * self._arm_mass_diagonal())
         tau = self.kp * err + kd * (qd_d - qd) + d.qfrc_bias[self._dadr]
         d.ctrl[self._act] = np.clip(tau, self._tau_lo, self._tau_hi)
-        d.ctrl[self._fingers] = grip
+        d.ctrl[self._fingers] = grip if self.grip_override is None else self.grip_override
         mujoco.mj_step2(m, d)
         return float(np.abs(err).max())
 

@@ -1,0 +1,58 @@
+"""Failure injection: each injected failure happens in the physics, and the critic notices it."""
+
+import json
+
+import numpy as np
+import pytest
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.errors import ConfigError
+from novaplan_core.planning.loop import EpisodeRunner
+from novaplan_core.sim.injection import Injection, Injector, parse_injections
+from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.world import SimWorld
+from novaplan_core.supervisor import AutoSupervisor
+from novaplan_core.tasks import make_task
+
+
+def test_parse_injections_names_the_bad_spec():
+    assert parse_injections(["slip@2", "jam@3"]) == (Injection("slip", 2), Injection("jam", 3))
+    for bad in ("slip", "melt@2", "slip@0", "slip@x"):
+        with pytest.raises(ConfigError, match=f"--inject '{bad}'"):
+            parse_injections([bad])
+    with pytest.raises(ConfigError, match="at most one failure per step"):
+        parse_injections(["slip@2", "misplace@2"])
+
+
+def test_misplace_and_jam_move_the_object_in_the_physics():
+    world = SimWorld(0)
+    red, _ = world.block_pose("block_red")
+    inj = Injector(world, (Injection("misplace", 1), Injection("jam", 2)), seed=3)
+    rec = inj.after_step(1, "block_red", None)
+    p, _ = world.block_pose("block_red")
+    assert rec["failure"] == "misplace" and 0.05 - 1e-6 <= rec["moved_m"] <= 0.08 + 1e-6
+    assert abs(p[2] - BLOCK_SIZE / 2) < 0.005  # it lies on the table
+    # jam: put blue on red, then jam it: it stays tilted on the rim
+    bp, _ = world.block_pose("block_blue")
+    adr = world.scene.block_qpos_adr["block_blue"]
+    world.data.qpos[adr:adr + 3] = p + np.array([0.0, 0.0, BLOCK_SIZE])
+    world.data.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
+    rec = inj.after_step(2, "block_blue", "block_red")
+    _, q = world.block_pose("block_blue")
+    tilt = np.degrees(2 * np.arccos(min(1.0, abs(q[0]))))
+    assert rec["failure"] == "jam" and tilt > 5.0
+
+
+@pytest.mark.slow
+def test_a_slip_is_caught_by_the_critic_and_recovered(tmp_path):
+    world = SimWorld(0)
+    runner = EpisodeRunner(world, make_task("block_stacking", 0), AutoSupervisor(), NovaPlanConfig(),
+                           runs_root=tmp_path, seed=0, injections=parse_injections(["slip@1"]))
+    res = runner.run(max_steps=2)
+    events = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
+    slip = [e for e in events if e["kind"] == "injected"]
+    assert len(slip) == 1 and slip[0]["body"] == "block_blue" and slip[0]["at_height_m"] > BLOCK_SIZE / 2 + 0.03
+    verdicts = [e for e in events if e["kind"] == "verified"]
+    assert verdicts[0]["success"] is False and verdicts[0]["ground_truth_steps"] == 0
+    assert verdicts[1]["success"] is True and verdicts[1]["ground_truth_steps"] == 1
+    assert res.recoveries == 1 and res.recoveries_succeeded == 1 and res.executed_steps == 2
