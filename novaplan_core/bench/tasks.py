@@ -1,0 +1,104 @@
+"""``novaplan bench tasks``: the simulated task suite run autonomously, scored by ground truth.
+
+Each task runs ``trials`` episodes (seeds ``seed``, ``seed + 1``, ...) under the
+auto-approving supervisor with the default failure-mode mix. Per task it reports
+the episode success rate, the per-step success (the fraction of trials with at least
+k steps done, like the paper's long-horizon figure), recoveries triggered and
+succeeded, and the wall time per executed step; and it draws per-step success per
+task into a PNG.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from novaplan_core.config import NovaPlanConfig
+from novaplan_core.errors import ConfigError
+
+
+def summarise(task_results: Sequence[dict], steps_total: int) -> dict:
+    """One task's entry of the benchmark JSON from its episodes' ``EpisodeResult.to_json()``."""
+    n = len(task_results)
+    if n == 0:
+        raise ConfigError("a task needs at least one trial to summarise")
+    done = np.array([r["steps_completed"] for r in task_results])
+    executed = sum(max(1, r.get("executed_steps", 0)) for r in task_results)
+    return {
+        "success_rate": float(np.mean([r["success"] for r in task_results])),
+        "step_success": [float(np.mean(done >= k)) for k in range(1, steps_total + 1)],
+        "recoveries_triggered": int(sum(r["recoveries"] for r in task_results)),
+        "recoveries_succeeded": int(sum(r.get("recoveries_succeeded", 0) for r in task_results)),
+        "wall_s_per_step": round(float(sum(r["wall_s"] for r in task_results) / executed), 2),
+    }
+
+
+def draw_step_success(tasks: dict[str, dict], path: Path, title: str) -> Path:
+    """Per-step success per task, one line each (step k on x, fraction of trials on y)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    for name, entry in sorted(tasks.items()):
+        ys = entry["step_success"]
+        ax.plot(range(1, len(ys) + 1), ys, marker="o", label=f"{name} ({entry['success_rate']:.0%})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("trials with this step done")
+    ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def run_tasks_benchmark(
+    trials: int, seed: int, *, tasks: Sequence[str] | None = None, runs_dir: Path = Path("runs"),
+    figure: Path | None = None, cfg: NovaPlanConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Run every task (or ``tasks``) ``trials`` times; returns the benchmark JSON object."""
+    from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.supervisor import AutoSupervisor
+    from novaplan_core.tasks import TASKS, make_task, make_world
+
+    if trials < 1:
+        raise ConfigError(f"--trials={trials} must be >= 1")
+    names = list(tasks) if tasks else sorted(TASKS)
+    unknown = [n for n in names if n not in TASKS]
+    if unknown:
+        raise ConfigError(f"unknown tasks {unknown}; known tasks: {sorted(TASKS)}")
+    cfg = cfg or NovaPlanConfig()
+    say = progress or (lambda msg: None)
+    out: dict[str, dict] = {}
+    for name in names:
+        results = []
+        steps_total = 0
+        world = None
+        for k in range(trials):
+            task = make_task(name, seed + k)
+            steps_total = task.steps_total
+            world = world or make_world(task, seed + k)
+            say(f"{name}: trial {k + 1}/{trials} (seed {seed + k})")
+
+            def step_progress(msg: str, name: str = name) -> None:
+                say(f"  {name}: {msg}")
+
+            runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=runs_dir / "bench_tasks",
+                                   seed=seed + k, progress=step_progress)
+            res = runner.run()
+            results.append(res.to_json())
+            say(f"{name}: trial {k + 1}: {'success' if res.success else 'failure'}, "
+                f"{res.steps_completed}/{res.steps_total} steps"
+                + (f" ({res.error})" if res.error else ""))
+        out[name] = summarise(results, steps_total)
+    fig_path = figure or runs_dir / f"bench_tasks_seed{seed}_trials{trials}.png"
+    draw_step_success(out, fig_path, f"NovaPlan simulated suite: per-step success ({trials} trials, seed {seed})")
+    return {"seed": seed, "trials": trials, "tasks": out, "figure": str(fig_path)}

@@ -1,0 +1,36 @@
+"""The task-suite benchmark's summary numbers and figure."""
+
+import cv2
+import pytest
+
+from novaplan_core.bench.tasks import draw_step_success, summarise
+from novaplan_core.errors import ConfigError
+
+
+def _ep(done, success, recoveries=0, recovered=0, wall=30.0, executed=3):
+    return {"steps_completed": done, "success": success, "recoveries": recoveries,
+            "recoveries_succeeded": recovered, "wall_s": wall, "executed_steps": executed}
+
+
+def test_summary_counts_per_step_success_and_recoveries():
+    eps = [_ep(3, True), _ep(1, False, recoveries=2, recovered=1, executed=4), _ep(2, False), _ep(0, False, executed=0)]
+    s = summarise(eps, steps_total=3)
+    assert s["success_rate"] == pytest.approx(0.25)
+    assert s["step_success"] == pytest.approx([0.75, 0.5, 0.25])
+    assert s["recoveries_triggered"] == 2 and s["recoveries_succeeded"] == 1
+    # 120 s over 3 + 4 + 3 + 1 (an episode that executed nothing still cost a step's time) steps
+    assert s["wall_s_per_step"] == pytest.approx(120.0 / 11, abs=0.01)
+    with pytest.raises(ConfigError):
+        summarise([], 3)
+
+
+def test_the_figure_is_a_png_with_one_line_per_task(tmp_path):
+    tasks = {"a": summarise([_ep(3, True)], 3), "b": summarise([_ep(1, False)], 3)}
+    path = draw_step_success(tasks, tmp_path / "fig.png", "test")
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 600
+    # matplotlib's first two line colours (tab:blue, tab:orange) are both drawn
+    b, g, r = img[..., 0].astype(int), img[..., 1].astype(int), img[..., 2].astype(int)
+    blue = ((b > 150) & (r < 80) & (g > 90) & (g < 150)).sum()
+    orange = ((r > 220) & (g > 100) & (g < 160) & (b < 60)).sum()
+    assert blue > 50 and orange > 50
