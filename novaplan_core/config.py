@@ -138,7 +138,13 @@ class PlannerConfig:
     num_candidates: int = 2
     """N_c: sub-goal candidates (beams) kept per step."""
     rollouts_per_proposal: int = 4
-    """L: video rollouts generated per proposal while planning."""
+    """L: video rollouts generated per proposal while planning (K of the strategic-mode search)."""
+    actions_per_beam: int = 2
+    """A: actions the planner proposes for each beam at every strategic-mode search step."""
+    min_horizon: int = 1
+    """Smallest planning horizon a not-yet-done task gets, steps."""
+    max_horizon: int = 6
+    """Largest strategic-mode horizon N the search plans ahead, steps (the paper's example plans are 3-4 steps)."""
     execution_rollouts: int = 8
     """Rollouts regenerated per video backend at execution time."""
     num_frames: int = 41
@@ -147,6 +153,14 @@ class PlannerConfig:
     """Frame rate of generated videos."""
     max_recovery_attempts: int = 2
     """Recovery attempts per step before the episode pauses for the operator."""
+    max_concurrent_rollouts: int | None = None
+    """Rollouts of one batch generated at once (>= 1); None: the video backend's reported worker
+    count if it reports one, else the imaginer's default (see ``planning.rollout_pool``)."""
+
+    def __post_init__(self) -> None:
+        n = self.max_concurrent_rollouts
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ConfigError(f"max_concurrent_rollouts={n!r} must be None (ask the backend) or an int >= 1")
 
 
 @dataclass(frozen=True)

@@ -67,3 +67,7 @@ class BackendPayloadError(BackendError):
 
 class BackendJobNotFound(BackendError):
     """A backend does not know the job id it was asked about."""
+
+
+class PlanningError(NovaPlanError):
+    """The high-level planner could not produce a usable proposal set or plan."""
