@@ -1,19 +1,24 @@
 """The console's one-line answer to "what is the system doing, and what does it wait for?".
 
 ``ConsoleStatus`` folds episode events and operator-session requests into a short
-markdown text. It holds no viser state, so it can be read from any thread (the
-HTTP API or a test can show the same line the console shows).
+markdown text, with a line of per-rollout progress while candidates are being
+imagined. It holds no viser state, so it can be read from any thread (the HTTP API
+or a test can show the same line the console shows). ``RolloutProgressView`` draws
+the same rollout progress into a viser progress bar, on the UI thread.
 """
 
 from __future__ import annotations
 
 import threading
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
+from novaplan_core.planning.rollout_pool import TERMINAL_STATES
 from novaplan_core.supervisor import DecisionRequest
 
 if TYPE_CHECKING:
     from novaplan_core.planning.loop import EpisodeEvent
+    from novaplan_core.planning.rollout_pool import RolloutProgress
 
 _ACTIVITY: dict[str, str] = {
     "observation": "Observed the scene; proposing and imagining rollouts...",
@@ -31,6 +36,23 @@ _WAITING: dict[str, str] = {
 }
 """What the operator is asked to do for each decision kind."""
 
+ROLLOUT_GLYPHS: dict[str, str] = {"queued": "·", "running": "▶", "done": "✓", "failed": "✗", "cancelled": "-"}
+"""One character per rollout state in the progress line."""
+
+
+@dataclass(frozen=True)
+class BatchProgress:
+    """Where the batch of candidate rollouts being imagined is."""
+
+    done: int
+    """Rollouts that have arrived."""
+    total: int
+    """Rollouts in the batch."""
+    fraction: float
+    """Mean completion of the batch's rollouts, [0, 1]."""
+    glyphs: str
+    """One ``ROLLOUT_GLYPHS`` character per rollout, in rollout order."""
+
 
 class ConsoleStatus:
     """Thread-safe status line built from episode events and pending decisions."""
@@ -44,6 +66,7 @@ class ConsoleStatus:
         self._stopped = False
         self._finished = False
         self._error = ""
+        self._batch: list[RolloutProgress | None] = []
 
     @property
     def step(self) -> int:
@@ -57,11 +80,38 @@ class ConsoleStatus:
         with self._lock:
             return self._finished or self._stopped
 
+    @property
+    def rollout_progress(self) -> BatchProgress | None:
+        """The batch being imagined, or None when no batch is in progress."""
+        with self._lock:
+            return self._batch_progress()
+
+    def _batch_progress(self) -> BatchProgress | None:
+        batch = self._batch
+        if not batch or all(p is not None and p.state in TERMINAL_STATES for p in batch):
+            return None
+        fractions = [0.0 if p is None else (1.0 if p.state == "done" else p.fraction) for p in batch]
+        return BatchProgress(
+            done=sum(1 for p in batch if p is not None and p.state == "done"), total=len(batch),
+            fraction=sum(fractions) / len(batch),
+            glyphs="".join(ROLLOUT_GLYPHS[p.state if p is not None else "queued"] for p in batch),
+        )
+
+    def _on_rollout_progress(self, p: RolloutProgress) -> None:
+        if len(self._batch) != p.total or (p.state == "queued" and p.index == 0):
+            self._batch = [None] * p.total
+        self._batch[p.index] = p
+
     def on_event(self, event: EpisodeEvent) -> None:
         """Fold one episode event into the activity text."""
         with self._lock:
             self._step = max(self._step, int(event.step))
             data = event.data
+            if event.kind == "rollout_progress":
+                self._on_rollout_progress(data["progress"])
+                return
+            if event.kind not in ("rollout_generated", "tick"):
+                self._batch = []  # any other stage means the batch is over
             if event.kind in _ACTIVITY:
                 if event.kind == "tick" and self._activity == _ACTIVITY["tick"]:
                     return
@@ -140,6 +190,9 @@ class ConsoleStatus:
                     body += f"  \n{advice}"
             else:
                 body = self._activity
+                batch = self._batch_progress()
+                if batch is not None:
+                    body += f"  \nRollouts {batch.done}/{batch.total} {batch.glyphs}"
             note = f"  \n_{self._note}_" if self._note else ""
             return f"{head} - {body}{note}"
 
@@ -163,3 +216,28 @@ def _default_advice(request: DecisionRequest) -> str:
     if request.kind == "approve_motion" and request.default.action != "execute":
         return f"The safety check failed; the default is to {request.default.action}."
     return ""
+
+
+class RolloutProgressView:
+    """A viser progress bar showing ``ConsoleStatus.rollout_progress`` (hidden between batches).
+
+    Args:
+        gui: a viser ``GuiApi`` (``server.gui``).
+        status: the status the bar follows.
+        order: viser order of the bar (e.g. just after the status markdown's).
+    """
+
+    def __init__(self, gui: Any, status: ConsoleStatus, order: float | None = None):
+        self._status = status
+        self.bar = gui.add_progress_bar(0.0, visible=False, animated=True, order=order)
+
+    def refresh(self) -> None:
+        """Match the bar to the status (call on the UI thread)."""
+        batch = self._status.rollout_progress
+        visible = batch is not None
+        if self.bar.visible != visible:
+            self.bar.visible = visible
+        if batch is not None:
+            value = round(100.0 * min(1.0, max(0.0, batch.fraction)), 1)
+            if self.bar.value != value:
+                self.bar.value = value

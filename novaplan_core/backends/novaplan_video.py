@@ -135,6 +135,21 @@ class NovaPlanVideoClient(JobServicePolicies):
             )
         return health
 
+    def worker_count(self) -> int | None:
+        """How many jobs the service runs at once: ``worker_count`` of GET /health (None if absent).
+
+        Raises:
+            BackendUnavailable, BackendContractError: as ``check_health``.
+            BackendPayloadError: ``worker_count`` is present but not an int >= 1.
+        """
+        count = self.check_health().get("worker_count")
+        if count is None:
+            return None
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise BackendPayloadError(f"{_SERVICE}: {self.base_url}/health reports worker_count={count!r}; "
+                                      "expected an int >= 1")
+        return count
+
     def payload(self, req: VideoRequest) -> dict[str, Any]:
         """The POST /submit JSON for ``req`` (first/last frames as JPEG q95 base64)."""
         first = media.check_rgb_image(req.first_frame, what="VideoRequest.first_frame")

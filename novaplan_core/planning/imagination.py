@@ -3,18 +3,32 @@
 The loop asks an ``Imaginer`` for one rollout of a proposal from the live
 observation; both kinds return the same ``Rollout`` (RGB frames + relative depth),
 so everything downstream (calibration, tracking, scoring, grounding) is shared.
+``planning.rollout_pool`` calls ``imagine`` from several threads at once, up to
+what the imaginer's optional ``max_workers()`` reports.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Protocol
 
 import mujoco
 
-from novaplan_core.backends.protocols import VideoModel, VideoRequest
-from novaplan_core.errors import BackendPayloadError
+from novaplan_core.backends.protocols import ProgressCallback, VideoModel, VideoRequest
+from novaplan_core.errors import BackendPayloadError, ConfigError, RenderError
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.types import Observation, Proposal, Rollout
+
+VIDEO_SHARE = 0.9
+"""Part of a service rollout's progress fraction given to the video; the depth estimate is the rest."""
+SIM_DEFAULT_WORKERS = 1
+"""Simulated rollouts in flight at once by default. Measured on the shared 2-core machine (8
+rollouts x 41 frames at 640x480, 5 interleaved repeats, load average 3.4-5.3, the renderer
+patched to release its GL context after each frame so two threads can share it): median
+11.6 s with 1 worker, 12.2 s with 2 (2 workers / 1 = 1.05; CPU 7.8 s vs 8.1 s). Rendering,
+56% of a rollout, is serialised by the GL lock and there is no idle core to overlap the
+rest on. More than 1 also needs ``sim.render`` to release its EGL context after each frame:
+unpatched, a context stays current on the thread that used it last and other threads fail."""
 
 
 def video_prompt(proposal: Proposal) -> str:
@@ -28,32 +42,93 @@ def video_prompt(proposal: Proposal) -> str:
 
 
 class Imaginer(Protocol):
-    """Produces one rollout of a proposal from the live observation."""
+    """Produces one rollout of a proposal from the live observation.
+
+    Imaginers may also have ``max_workers() -> int | None``: how many ``imagine`` calls
+    they serve at once (None: no opinion); ``planning.rollout_pool`` reads it.
+    """
 
     name: str
 
     def imagine(
         self, obs: Observation, state: mujoco.MjData, proposal: Proposal, seed: int, *,
-        num_frames: int, fps: int, rollout_id: int,
+        num_frames: int, fps: int, rollout_id: int, progress: ProgressCallback | None = None,
     ) -> Rollout: ...
 
 
 class SimImaginer:
-    """The embedded simulated video model (it renders from the scene state)."""
+    """The embedded simulated video model (it renders from the scene state).
 
-    def __init__(self, video: SimVideoModel):
+    Thread-safe: each concurrent ``imagine`` call gets a ``SimVideoModel`` of its own (its
+    own ``MjData``), made like ``video`` on first need and reused afterwards, so the pool
+    grows to the largest number of calls in flight. Rendering itself is serialised by the
+    renderer's GL lock.
+
+    Args:
+        video: the simulated video model; more like it are made for concurrent calls.
+        workers: what ``max_workers`` reports, i.e. how many rollouts the loop generates at
+            once by default (>= 1; default ``SIM_DEFAULT_WORKERS``).
+    """
+
+    def __init__(self, video: SimVideoModel, workers: int = SIM_DEFAULT_WORKERS):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ConfigError(f"SimImaginer workers={workers!r} must be an int >= 1")
         self.video = video
         self.name = video.name
+        self.workers = workers
+        self._lock = threading.Lock()
+        self._free: list[SimVideoModel] = [video]
+        self._made = 1
 
-    def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id) -> Rollout:
-        return self.video.generate(state, proposal, seed, num_frames=num_frames, rollout_id=rollout_id, fps=fps)
+    @property
+    def models_made(self) -> int:
+        """How many ``SimVideoModel`` instances the pool holds (1 + the extra ones made)."""
+        with self._lock:
+            return self._made
+
+    def max_workers(self) -> int:
+        """Simulated rollouts to generate at once (the ``workers`` given)."""
+        return self.workers
+
+    def _checkout(self) -> SimVideoModel:
+        with self._lock:
+            if self._free:
+                return self._free.pop()
+            self._made += 1
+        v = self.video
+        return SimVideoModel(v.world, flaw_rates=v.flaws, resolution=v.resolution)
+
+    def _checkin(self, video: SimVideoModel) -> None:
+        with self._lock:
+            self._free.append(video)
+
+    def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id, progress=None) -> Rollout:
+        video = self._checkout()
+        try:
+            return video.generate(state, proposal, seed, num_frames=num_frames, rollout_id=rollout_id, fps=fps)
+        except Exception as exc:
+            if type(exc).__module__.startswith("OpenGL"):  # PyOpenGL's EGL/GL errors
+                raise RenderError(
+                    f"simulated rollout {rollout_id} could not render on thread "
+                    f"{threading.current_thread().name!r} ({type(exc).__name__}): the renderer's GL context "
+                    "stays current on the thread that used it last, so simulated rollouts must run one at a "
+                    "time on the loop's thread; set max_concurrent_rollouts to None or 1 for the simulated "
+                    "video model"
+                ) from exc
+            raise
+        finally:
+            self._checkin(video)
 
 
 class ServiceImaginer:
     """A real video model (NovaPlan service, OpenAI Videos API) with a depth service for its frames.
 
+    Thread-safe when its video and depth clients are (the NovaPlan and OpenAI clients
+    open one HTTP connection per call).
+
     Args:
-        video: any ``VideoModel``.
+        video: any ``VideoModel``; if it has ``worker_count() -> int | None`` (the NovaPlan
+            video client reads it from /health), that is what ``max_workers`` reports.
         depth: a service with ``estimate_depth(frames, depth_prior_m, intrinsics)`` (NovaPlan's
             object-flow service); its output is recalibrated against the sensor like any other.
     """
@@ -63,13 +138,22 @@ class ServiceImaginer:
         self.depth = depth
         self.name = video.name
 
-    def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id) -> Rollout:
+    def max_workers(self) -> int | None:
+        """The video backend's reported worker count, or None if it reports none."""
+        ask = getattr(self.video, "worker_count", None)
+        return ask() if callable(ask) else None
+
+    def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id, progress=None) -> Rollout:
         K = obs.intrinsics
         request = VideoRequest(
             first_frame=obs.rgb, prompt=video_prompt(proposal), num_videos=1, seed=seed, num_frames=num_frames,
             fps=fps, width=K.width, height=K.height,
         )
-        videos = self.video.generate(request)
+        def video_progress(stage: str, fraction: float) -> None:
+            if progress is not None:
+                progress(stage, VIDEO_SHARE * fraction)
+
+        videos = self.video.generate(request, video_progress)
         if not videos:
             raise BackendPayloadError(f"video backend {self.name!r} returned no video for seed {seed}")
         v = videos[0]
@@ -79,6 +163,8 @@ class ServiceImaginer:
                 f"video backend {self.name!r} returned {frames.shape[2]}x{frames.shape[1]} frames; "
                 f"expected the camera's {K.width}x{K.height}"
             )
+        if v.depth is None and progress is not None:
+            progress("depth", VIDEO_SHARE)
         depth = v.depth if v.depth is not None else self.depth.estimate_depth(frames, obs.depth, K)
         return Rollout(
             rollout_id=rollout_id, proposal=proposal, seed=seed, frames=frames, depth=depth, fps=v.fps,

@@ -42,10 +42,11 @@ from novaplan_core.planning.hand_grounding import contact_points_world, ground_h
 from novaplan_core.planning.images import grid_image
 from novaplan_core.planning.imagination import Imaginer, SimImaginer
 from novaplan_core.planning.outputs import write_execution_step
-from novaplan_core.planning.rule_planner import FINISH, RulePlanner
+from novaplan_core.planning.planner import OfflinePlanner, Planner, StepTarget
+from novaplan_core.planning.rollout_pool import generate_rollouts, resolve_max_workers
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
-from novaplan_core.planning.verification import Verdict, verify_step
+from novaplan_core.planning.verification import Verdict
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
@@ -133,7 +134,7 @@ class EpisodeRunner:
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
         grasp_proposer: Any = None, imaginer: Imaginer | None = None,
         hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
-        injections: tuple[Injection, ...] = (),
+        injections: tuple[Injection, ...] = (), planner: Planner | None = None,
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
@@ -147,6 +148,8 @@ class EpisodeRunner:
                 each validated step is mirrored on the simulated FR3 and handed to that robot,
                 whose returned RGB-D observation is what the loop perceives next. None: the
                 simulated FR3 alone.
+            planner: proposes, ranks, verifies and picks recoveries (``planning.planner``): the
+                VLM planner, or by default the offline one (perception and the goal text).
             injections: failures to inject into the simulated world (``sim.injection``), for
                 recovery demos; the critic has to notice them from the camera.
         """
@@ -165,7 +168,7 @@ class EpisodeRunner:
         self.hand_estimator = SimHandEstimator()
         self.grasp_proposer = grasp_proposer
         self.hand_backend = hand_estimator
-        self.planner = RulePlanner(task.goal)
+        self.planner: Planner = planner or OfflinePlanner(task.goal, cfg.planner)
         self.episode_id = new_episode_id(task.name, seed)
         self.log = EpisodeLog(Path(runs_root), self.episode_id)
         self.robot = robot_factory(self.log.dir) if robot_factory is not None else None
@@ -216,31 +219,38 @@ class EpisodeRunner:
 
     # -- stages -------------------------------------------------------------------------------
     def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int) -> _Candidates:
+        """Generate the L candidates (``rollout_pool``: several at once if allowed), scoring each as it arrives."""
         L = self.cfg.planner.rollouts_per_proposal
+        self._check_stop()
         state = self.world.copy_data()
-        rollouts, analyses, scores = [], [], []
         blocks = perceive_blocks(obs)
-        for i in range(L):
-            self._check_stop()
-            self.progress(f"step {step}: generating rollout {i + 1}/{L}")
-            t0 = time.perf_counter()
-            r = self.imaginer.imagine(
-                obs, state, proposal, first_seed + i, num_frames=self.cfg.planner.num_frames,
-                fps=self.cfg.planner.fps, rollout_id=i,
-            )
-            t1 = time.perf_counter()
+        workers = resolve_max_workers(self.cfg.planner.max_concurrent_rollouts, self.imaginer, L)
+        self.progress(f"step {step}: generating {L} rollouts, {workers} at a time")
+        analyses: list[RolloutAnalysis | None] = [None] * L
+        scores: list[Score | None] = [None] * L
+        score_s = 0.0
+
+        def score(i: int, r: Rollout) -> None:  # runs on this thread, in finishing order
+            nonlocal score_s
             self._emit("rollout_generated", step, None, index=i, total=L)
+            t = time.perf_counter()
+            err = None
             try:
-                a = analyze_rollout(r, obs, self.cfg)
-                err = None
+                analyses[i] = analyze_rollout(r, obs, self.cfg)
             except NovaPlanError as exc:
-                a, err = None, str(exc)
-            rollouts.append(r)
-            analyses.append(a)
-            scores.append(score_rollout(r, a, obs, blocks, error=err))
-            self._stage_s["generate_s"] += t1 - t0
-            self._stage_s["score_s"] += time.perf_counter() - t1
-        return _Candidates(rollouts, analyses, scores)
+                err = str(exc)
+            scores[i] = score_rollout(r, analyses[i], obs, blocks, error=err)
+            score_s += time.perf_counter() - t
+
+        batch = generate_rollouts(
+            self.imaginer, obs, state, proposal, [first_seed + i for i in range(L)],
+            num_frames=self.cfg.planner.num_frames, fps=self.cfg.planner.fps, max_workers=workers,
+            stop_event=self.stop_event, on_rollout=score,
+            on_progress=lambda p: self._emit("rollout_progress", step, None, progress=p),
+        )
+        self._stage_s["generate_s"] += batch.generate_s  # wall time with at least one rollout generating
+        self._stage_s["score_s"] += score_s
+        return _Candidates(list(batch.rollouts), analyses, [s for s in scores if s is not None])
 
     def _publish_candidates(self, step: int, cands: _Candidates, proposal: Proposal) -> np.ndarray:
         flows = [a.flow_image if a is not None else r.frames[0] for r, a in zip(cands.rollouts, cands.analyses)]
@@ -442,15 +452,26 @@ class EpisodeRunner:
         step = 0
         try:
             last_failed = False
+            history: list[Proposal] = []
+            constraint = None
             while step < max_steps:
                 step += 1
                 self._check_stop()
                 obs = self._external_obs if self._external_obs is not None else self.world.observe()
                 self.log.write_image(step, "start.png", obs.rgb)
                 self._emit("observation", step, {"time_s": obs.time_s, "q": obs.q}, obs=obs)
-                proposal = self.planner.propose(obs)
-                self.log.event("proposal", step, **proposal.__dict__)
-                if proposal.action == FINISH:
+                structure = self.planner.structure(obs, tuple(history))
+                remaining = max(1, len(structure.pending))
+                self.log.event("task_structure", step, mode=structure.mode, horizon=structure.planning_horizon,
+                               pending=list(structure.pending), completed=list(structure.completed),
+                               reasoning=structure.reasoning)
+                pset = self.planner.propose(obs, 1, history=tuple(history), constraint_context=constraint,
+                                            remaining_horizon=remaining)
+                constraint = pset.constraint
+                proposal = pset.proposals[0]
+                self.log.event("proposal", step, **proposal.__dict__, planner=getattr(self.planner, "name", "?"),
+                               constraint=constraint.to_text(), notes=list(pset.notes))
+                if pset.finished:
                     step -= 1
                     break
                 if last_failed:
@@ -506,7 +527,10 @@ class EpisodeRunner:
                 if self.robot is not None:
                     after = self._hand_off(step, grounded)
                 self.log.write_image(step, "after.png", after.rgb)
-                verdict: Verdict = verify_step(after, proposal, analysis, obs)
+                target = StepTarget(frame=chosen.frames[-1], analysis=analysis)
+                verdict: Verdict = self.planner.verify(obs, after, target, proposal)
+                if verdict.success:
+                    history.append(proposal)
                 timing["verify_s"] = time.time() - t
                 truth = self.task.steps_succeeded(self.world)
                 self._emit("verified", step, {"success": verdict.success, "reason": verdict.reason,
