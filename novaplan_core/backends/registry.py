@@ -28,6 +28,12 @@ ROLE_CHOICES: dict[str, dict[str, str]] = {
                    "relative_ee_transforms go to <run>/step_NNN/observation_request.json and the robot answers "
                    "with an RGB-D bundle + READY in --handoff-dir (the simulated FR3 mirrors the motion)",
     },
+    "vlm": {
+        "offline": "the offline planner: proposals, ranking, verification and recovery from perception and "
+                   "the goal text",
+        "openai": "any OpenAI-compatible chat endpoint with image input at $NOVAPLAN_VLM_BASE_URL "
+                  "(model $NOVAPLAN_VLM_MODEL, key $NOVAPLAN_VLM_API_KEY)",
+    },
     "grasp": {
         "sim": "antipodal sampling on the object's point cloud (offline)",
         "graspgen": "GraspGen's ZMQ server at $NOVAPLAN_GRASPGEN_ENDPOINT (default tcp://127.0.0.1:5556)",
@@ -80,6 +86,18 @@ def make_imaginer(video: str, depth: str, world: Any) -> Any:
 
         model = OpenAIVideosClient()
     return ServiceImaginer(model, NovaPlanObjectFlowClient())
+
+
+def make_planner(name: str, goal: str, cfg: Any) -> Any:
+    """The planner (proposals, ranking, verification, recovery) for a task's goal text."""
+    _check("vlm", name)
+    from novaplan_core.planning.planner import OfflinePlanner, VLMPlanner
+
+    if name == "offline":
+        return OfflinePlanner(goal, cfg.planner)
+    from novaplan_core.backends.openai_vlm import OpenAICompatibleVLM
+
+    return VLMPlanner(OpenAICompatibleVLM(), goal, cfg.planner)
 
 
 def make_hand_estimator(name: str) -> Any:

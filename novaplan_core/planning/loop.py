@@ -42,7 +42,7 @@ from novaplan_core.planning.hand_grounding import contact_points_world, ground_h
 from novaplan_core.planning.images import grid_image
 from novaplan_core.planning.imagination import Imaginer, SimImaginer
 from novaplan_core.planning.outputs import write_execution_step
-from novaplan_core.planning.planner import OfflinePlanner, Planner, StepTarget
+from novaplan_core.planning.planner import OfflinePlanner, Planner, RankCandidate, StepTarget
 from novaplan_core.planning.rollout_pool import generate_rollouts, resolve_max_workers
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
@@ -252,10 +252,15 @@ class EpisodeRunner:
         self._stage_s["score_s"] += score_s
         return _Candidates(list(batch.rollouts), analyses, [s for s in scores if s is not None])
 
-    def _publish_candidates(self, step: int, cands: _Candidates, proposal: Proposal) -> np.ndarray:
+    def _publish_candidates(self, step: int, obs: Observation, cands: _Candidates, proposal: Proposal) -> np.ndarray:
         flows = [a.flow_image if a is not None else r.frames[0] for r, a in zip(cands.rollouts, cands.analyses)]
         ids = [r.rollout_id for r in cands.rollouts]
         grid = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids)
+        geometric = None
+        if getattr(self.planner, "name", "offline") != "offline":  # the VLM ranks from the grid image
+            geometric = [s.__dict__ for s in cands.scores]
+            cands.scores = self.planner.rank(grid, [
+                RankCandidate(r.rollout_id, proposal, r, a, obs) for r, a in zip(cands.rollouts, cands.analyses)])
         shown = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids,
                            captions=[f"score {s.score:.2f}" for s in cands.scores])
         self.log.write_image(step, "grid.png", grid)
@@ -263,7 +268,9 @@ class EpisodeRunner:
         sd = self.log.step_dir(step)
         self.log.write_json(sd / "sidecar_truth.json", [r.sidecar for r in cands.rollouts])
         scores = [s.__dict__ for s in cands.scores]
-        self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.__dict__},
+        self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.__dict__,
+                                             "ranked_by": getattr(self.planner, "name", "offline"),
+                                             "geometric_scores": geometric},
                    grid_image=shown, flow_images=flows, scores=cands.scores, proposal=proposal)
         return grid
 
@@ -277,7 +284,7 @@ class EpisodeRunner:
         while True:
             if cands is None:
                 cands = self._imagine(step, obs, proposal, first_seed)
-                self._publish_candidates(step, cands, proposal)
+                self._publish_candidates(step, obs, cands, proposal)
             open_scores = [s for s, r in zip(cands.scores, cands.rollouts) if r.seed not in rejected]
             best = max(open_scores, key=lambda s: s.score) if open_scores else None
             req = DecisionRequest(
