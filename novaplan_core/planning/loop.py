@@ -47,6 +47,7 @@ from novaplan_core.planning.rollout_pool import generate_rollouts, resolve_max_w
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
 from novaplan_core.planning.verification import Verdict
+from novaplan_core.recording_artifacts import write_grounding, write_observation
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
@@ -329,6 +330,7 @@ class EpisodeRunner:
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta)
         hand: HandFlowResult | None = None
+        track: HandTrack | None = None
         simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
         if (evaluation["should_switch_to_hand"] or not evaluation["valid"]) and (
                 simulated_hand or self.hand_backend is not None):
@@ -363,6 +365,7 @@ class EpisodeRunner:
         self.log.event("grasp", step, method=choice.method, T_world_tcp=choice.grasp.T_world_tcp,
                        width_m=choice.grasp.width_m, score=choice.grasp.confidence,
                        filters=choice.selection.counts if choice.selection is not None else None)
+        write_grounding(self.log.step_dir(step), analysis, choice, hand, track)
         self.log.write_image(step, "flow.png", analysis.flow_image)
         pts, uv = depth_to_points(obs.depth, obs.intrinsics, stride=3)
         self._emit(
@@ -373,7 +376,7 @@ class EpisodeRunner:
              "grasp_T_world_tcp": grounded.grasp.T_world_tcp},
             flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp,
             points_world=transform_points(obs.T_world_cam, pts), colors=obs.rgb[uv[:, 1], uv[:, 0]],
-            hand_flow=hand, grasp_choice=choice, analysis=analysis,
+            hand_flow=hand, hand_track=track, grasp_choice=choice, analysis=analysis,
         )
         return analysis, grounded
 
@@ -466,6 +469,7 @@ class EpisodeRunner:
                 self._check_stop()
                 obs = self._external_obs if self._external_obs is not None else self.world.observe()
                 self.log.write_image(step, "start.png", obs.rgb)
+                write_observation(self.log.step_dir(step), obs)
                 self._emit("observation", step, {"time_s": obs.time_s, "q": obs.q}, obs=obs)
                 structure = self.planner.structure(obs, tuple(history))
                 remaining = max(1, len(structure.pending))
