@@ -21,6 +21,7 @@ from novaplan_core.backends.registry import (
     make_grasp_proposer,
     make_hand_estimator,
     make_imaginer,
+    make_planner,
     make_robot_factory,
 )
 from novaplan_core.config import NovaPlanConfig, PlannerConfig
@@ -66,10 +67,11 @@ def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> d
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from app.progress import RolloutProgressBar
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.world import SimWorld
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import make_task
+    from novaplan_core.tasks import make_task, make_world
 
     cfg = _config(args)
     if args.episodes < 1:
@@ -79,13 +81,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     for k in range(args.episodes):
         seed = args.seed + k
         task = make_task(args.task, seed)
-        world = world or SimWorld(seed)
+        world = world or make_world(task, seed)
         _progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed}")
         def progress(msg: str, k: int = k) -> None:
             _progress(f"  ep {k + 1}: {msg}")
 
+        bar = RolloutProgressBar(sys.stderr, prefix=f"  ep {k + 1}: ", timestamps=True)
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
-                               progress=progress, **_backends(args, cfg, world))
+                               progress=progress, listeners=[bar], planner=make_planner(args.vlm, task.goal, cfg),
+                               **_backends(args, cfg, world))
         res = runner.run()
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
@@ -108,15 +112,19 @@ def cmd_console(args: argparse.Namespace) -> int:
 
     cfg = _config(args)
     proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
-    for role in ("video", "robot"):
-        if getattr(args, role) != "sim":
+    for role in ("video", "robot", "vlm"):
+        if getattr(args, role) not in ("sim", "offline"):
             raise NovaPlanError(f"--{role} {getattr(args, role)}: the console drives the simulated world only, so far; "
                                 "use real backends with `novaplan run`")
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
-                     runs_root=Path(args.runs_dir), grasp_proposer=proposer)
-    app.start()
-    _progress(f"NovaPlan console on http://{args.host}:{args.port} (Ctrl-C to quit)")
+                     runs_root=Path(args.runs_dir), grasp_proposer=proposer,
+                     api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token)
     try:
+        app.start()
+        _progress(f"NovaPlan console on {app.url} (Ctrl-C to quit)")
+        if app.api_url is not None:
+            _progress(f"HTTP API and episode browser on {app.api_url} (docs: {app.api_url}/docs); "
+                      f"control token: {app.api_token}")
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
@@ -133,6 +141,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.repeats < 5:
             raise NovaPlanError(f"--repeats={args.repeats}: medians need at least 5 repetitions")
         result = run_core_benchmark(repeats=args.repeats, seed=args.seed, progress=_progress)
+    elif args.suite == "tasks":
+        from novaplan_core.bench.tasks import run_tasks_benchmark
+
+        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+        result = run_tasks_benchmark(args.trials, args.seed, tasks=tasks, runs_dir=Path(args.runs_dir),
+                                     figure=Path(args.figure) if args.figure else None, progress=_progress)
     elif args.suite == "world":
         from novaplan_core.bench.world import run_world_benchmark
 
@@ -145,6 +159,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_export_rrd(args: argparse.Namespace) -> int:
+    from app.recording import RecordingError, export_rrd
+
+    try:
+        summary = export_rrd(Path(args.run_dir), Path(args.out), progress=_progress)
+    except ImportError as exc:  # the optional rerun extra is not installed
+        raise RecordingError(str(exc)) from exc
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        note = f"; missing {', '.join(summary['missing'])}" if summary["missing"] else ""
+        print(f"{summary['out']}: {summary['steps']} steps, {len(summary['entities'])} entities, "
+              f"{summary['bytes'] / 1e6:.1f} MB{note}")
     return 0
 
 
@@ -170,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--depth", choices=sorted(ROLE_CHOICES["depth"]), default=None,
                         help="depth of generated videos: " + help_text("depth")
                              + " (default: sim with --video sim, else novaplan)")
+        sp.add_argument("--vlm", choices=sorted(ROLE_CHOICES["vlm"]), default="offline",
+                        help="planner (proposals, rollout ranking, verification, recovery): " + help_text("vlm"))
         sp.add_argument("--hand", choices=sorted(ROLE_CHOICES["hand"]), default=None,
                         help="hand estimator for hand flow: " + help_text("hand")
                              + " (default: sim with --video sim, else novaplan)")
@@ -196,16 +228,34 @@ def build_parser() -> argparse.ArgumentParser:
     common(con)
     con.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")
+    con.add_argument("--api-port", type=int, default=8081,
+                     help="port of the HTTP API and episode browser on --host (default 8081; 0: any free port; "
+                          "-1: no API)")
+    con.add_argument("--token", default=None,
+                     help="bearer token for controlling API requests (>= 16 characters; default: generated and "
+                          "printed once)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world"],
+    bench.add_argument("suite", choices=["core", "world", "tasks"],
                        help="core: the grounding stages on one rendered rollout; world: simulated video "
-                            "generation speed and the scorer's precision at 1")
+                            "generation speed and the scorer's precision at 1; tasks: the simulated task "
+                            "suite run autonomously (success per task and per step, recoveries, time per step) "
+                            "with a PNG of per-step success")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
+    bench.add_argument("--trials", type=int, default=3, help="tasks: episodes per task (default 3)")
+    bench.add_argument("--tasks", default=None, help="tasks: comma-separated subset of the suite (default: all)")
+    bench.add_argument("--runs-dir", default="runs", help="tasks: where episodes and the figure go (default: runs)")
+    bench.add_argument("--figure", default=None,
+                       help="tasks: PNG path of the per-step success figure (default: in --runs-dir)")
     bench.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     bench.set_defaults(func=cmd_bench)
+    rrd = sub.add_parser("export-rrd", help="write a run directory's episode to a rerun recording (.rrd)")
+    rrd.add_argument("run_dir", metavar="RUN_DIR", help="the episode's run directory (runs/<episode_id>)")
+    rrd.add_argument("out", metavar="OUT.rrd", help="the recording to write (open it with `rerun OUT.rrd`)")
+    rrd.add_argument("--json", action="store_true", help="print the export summary as one JSON line")
+    rrd.set_defaults(func=cmd_export_rrd)
     return p
 
 

@@ -16,7 +16,9 @@ Example:
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,7 +28,7 @@ from app.console.decision_panel import DecisionPanel
 from app.console.pump import UiPump
 from app.console.rollout_panel import RolloutPanel, top_rollout_id
 from app.console.scene_view import SceneView, add_layer_controls
-from app.console.status import ConsoleStatus
+from app.console.status import ConsoleStatus, RolloutProgressView
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.world import SimWorld
@@ -57,6 +59,10 @@ class ConsoleApp:
         realtime_factor: 1 paces robot motion to wall-clock time so the operator can
             watch it and E-STOP it; 0 runs the physics as fast as it goes.
         grasp_proposer: grasp backend for the episode (None: the built-in sampler).
+        api_port: Port of the HTTP API (``app.api``) served beside the console on ``host``
+            (0: any free port; None: no API).
+        api_token: Bearer token that controlling API requests must carry (None: a fresh
+            ``secrets.token_urlsafe`` one; see ``api_token``).
     """
 
     def __init__(
@@ -71,6 +77,8 @@ class ConsoleApp:
         autostart: bool = True,
         realtime_factor: float = 1.0,
         grasp_proposer: object = None,
+        api_port: int | None = None,
+        api_token: str | None = None,
     ):
         self._realtime_factor = realtime_factor
         self._grasp_proposer = grasp_proposer
@@ -84,6 +92,7 @@ class ConsoleApp:
         self._world = SimWorld(seed)
         self._session = OperatorSession()
         self._session.listeners.append(self._on_request)
+        self._progress_view: RolloutProgressView | None = None
         self._status = ConsoleStatus()
         self._pump = UiPump(self._handle, self._redraw)
         self._server: viser.ViserServer | None = None
@@ -96,6 +105,11 @@ class ConsoleApp:
         self._top_rollout: int | None = None
         self._episode_lock = threading.Lock()
         self._stopped = False
+        self._api_port = api_port
+        self._api_token = api_token if api_token is not None else secrets.token_urlsafe(24)
+        self._api: Any = None
+        self.event_listeners: list[Callable[[EpisodeEvent], None]] = []
+        """Also called with every episode event, on the episode thread (the HTTP API streams them)."""
 
     # -- public API ------------------------------------------------------------
 
@@ -140,6 +154,16 @@ class ConsoleApp:
         return f"http://{self._host}:{self.port}"
 
     @property
+    def api_token(self) -> str:
+        """The token that controlling HTTP API requests must carry."""
+        return self._api_token
+
+    @property
+    def api_url(self) -> str | None:
+        """Address of the HTTP API and episode browser (after ``start``), None without one."""
+        return self._api.url if self._api is not None else None
+
+    @property
     def episode_running(self) -> bool:
         """True while the episode thread is alive."""
         return self._thread is not None and self._thread.is_alive()
@@ -159,10 +183,18 @@ class ConsoleApp:
             on_start=self._start_clicked,
             on_candidate=lambda rid: self._pump.post(("candidate", rid)),
         )
+        self._progress_view = RolloutProgressView(server.gui, self._status,
+                                                  order=self._decisions.status.order + 0.5)
         self._rollouts = RolloutPanel(server)
         self._scene = SceneView(server, self._world)
         add_layer_controls(server, self._scene)
         self._pump.start()
+        if self._api_port is not None:
+            from app.api import ApiServer, create_api  # deferred: FastAPI only when the API is wanted
+
+            self._api = ApiServer(create_api(self, self._api_token, self._runs_root), host=self._host,
+                                  port=self._api_port)
+            self._api.start()
         if self._autostart:
             self.start_episode()
         else:
@@ -223,6 +255,8 @@ class ConsoleApp:
             if self._thread.is_alive():
                 log.warning("episode thread still running %.0f s after abort", EPISODE_JOIN_TIMEOUT_S)
         self._pump.stop()
+        if self._api is not None:
+            self._api.stop()
         if self._server is not None:
             self._server.stop()
 
@@ -244,6 +278,11 @@ class ConsoleApp:
     def _on_event(self, event: EpisodeEvent) -> None:
         """Episode listener: record the status now, draw later on the UI thread."""
         self._status.on_event(event)
+        for cb in list(self.event_listeners):
+            try:
+                cb(event)
+            except Exception:  # a broken viewer must not stall the robot loop
+                log.exception("episode event listener failed")
         if event.kind == "tick":
             self._pump.mark_dirty()
         else:
@@ -271,6 +310,8 @@ class ConsoleApp:
             self._decisions.disable_all()
             self._scene.sync_robot()
         self._decisions.set_status(self._status.text)
+        if self._progress_view is not None:
+            self._progress_view.refresh()
 
     def _show_event(
         self, event: EpisodeEvent, scene: SceneView, rollouts: RolloutPanel, decisions: DecisionPanel
@@ -307,6 +348,8 @@ class ConsoleApp:
             self._scene.sync_robot()
         if self._decisions is not None:
             self._decisions.set_status(self._status.text)
+            if self._progress_view is not None:
+                self._progress_view.refresh()
 
     # -- viser callbacks -----------------------------------------------------------
 
