@@ -55,6 +55,20 @@ class Proposal:
     reasoning: str = ""
     target_object: str | None = None
     """The object the tracked one is placed on or in, if any."""
+    mode: str = "grasp"
+    """"grasp" (pick and move) or "non_prehensile" (one push with ``contact_finger``: a recovery)."""
+    contact_finger: str | None = None
+    """The finger that pushes, non-prehensile only."""
+    video_prompt: str | None = None
+    """The exact video prompt (the recovery's prompt P); None lets the imaginer word it."""
+    goal_frame: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """(H, W, 3) uint8 target frame for first-last-frame generation (recovery), or None."""
+
+    def record(self) -> dict:
+        """JSON-safe fields for logs (the goal frame is saved as an image, not inlined)."""
+        return {"action": self.action, "track_object": self.track_object, "reasoning": self.reasoning,
+                "target_object": self.target_object, "mode": self.mode, "contact_finger": self.contact_finger,
+                "video_prompt": self.video_prompt, "has_goal_frame": self.goal_frame is not None}
 
 
 @dataclass(frozen=True)

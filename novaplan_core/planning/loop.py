@@ -269,7 +269,7 @@ class EpisodeRunner:
         sd = self.log.step_dir(step)
         self.log.write_json(sd / "sidecar_truth.json", [r.sidecar for r in cands.rollouts])
         scores = [s.__dict__ for s in cands.scores]
-        self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.__dict__,
+        self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.record(),
                                              "ranked_by": getattr(self.planner, "name", "offline"),
                                              "geometric_scores": geometric},
                    grid_image=shown, flow_images=flows, scores=cands.scores, proposal=proposal)
@@ -480,7 +480,7 @@ class EpisodeRunner:
                                             remaining_horizon=remaining)
                 constraint = pset.constraint
                 proposal = pset.proposals[0]
-                self.log.event("proposal", step, **proposal.__dict__, planner=getattr(self.planner, "name", "?"),
+                self.log.event("proposal", step, **proposal.record(), planner=getattr(self.planner, "name", "?"),
                                constraint=constraint.to_text(), notes=list(pset.notes))
                 if pset.finished:
                     step -= 1
