@@ -125,3 +125,67 @@ def test_scorer_rejects_visible_flaws(scene, flaw):
         err = None
     s = score_rollout(r, a, obs, perceive_blocks(obs), error=err)
     assert not s.success and s.score <= 0.2, (flaw, s.reason)
+
+
+ORIGINAL_MODES = ("wrong_placement", "incomplete", "no_motion", "wrong_object", "wrong_direction", "teleport",
+                  "vanish", "large_rotation", "floating_hand", "occlusion")
+
+
+def test_new_modes_are_drawn_after_the_original_ten():
+    from novaplan_core.sim.flaws import draw_flaw
+
+    rates = FlawRates()
+    names = rates.flaw_names()
+    assert names == (*ORIGINAL_MODES, "new_object", "hand_out_of_frame")
+    assert 0.38 <= sum(getattr(rates, n) for n in names) <= 0.45  # flawed ~40% of the time
+    old = dataclasses.replace(rates, new_object=0.0, hand_out_of_frame=0.0)
+    for seed in range(3000):  # every seed that drew an original mode still draws it
+        a, b = draw_flaw(np.random.default_rng(seed), old), draw_flaw(np.random.default_rng(seed), rates)
+        assert a is None or a == b
+        assert b in (None, a, "new_object", "hand_out_of_frame")
+    assert FlawRates.only("new_object").new_object == 1.0 and FlawRates.none().hand_out_of_frame == 0.0
+
+
+def test_new_object_appears_as_a_new_coloured_blob_mid_video(scene):
+    import cv2
+
+    r, obs = _generate(scene, "new_object")
+    new = r.sidecar["new_object"]
+    assert new["color"] == "magenta"  # the scene has red, blue, green and yellow blocks
+    hsv = [cv2.cvtColor(f, cv2.COLOR_RGB2HSV) for f in r.frames]
+    area = [int(cv2.inRange(h, np.array([148, 120, 40], np.uint8), np.array([168, 255, 255], np.uint8)).sum() // 255)
+            for h in hsv]
+    t = new["frame"]
+    assert len(r.frames) // 3 <= t <= 2 * len(r.frames) // 3
+    assert max(area[:t]) == 0 and min(area[t:]) > 150
+    # the blob sits on the table where the sidecar says (from the video's own depth)
+    cal = calibrate_depth(r.depth[0], obs.depth, NovaPlanConfig().depth)
+    m = cv2.inRange(hsv[-1], np.array([148, 120, 40], np.uint8), np.array([168, 255, 255], np.uint8)) > 0
+    pts, _ = depth_to_points(np.nan_to_num(cal.apply(r.depth[-1])), obs.intrinsics, mask=m)
+    c = transform_points(obs.T_world_cam, pts).mean(axis=0)
+    assert np.linalg.norm(c[:2] - np.asarray(new["position_world"][:2])) < 0.03
+    # nothing else changes: the motion is the clean rollout's of the same seed
+    world, _ = scene
+    clean = SimVideoModel(world, FlawRates.none()).generate(world.copy_data(), stacking_proposal(), seed=21)
+    assert np.allclose(r.sidecar["object_positions_world"], clean.sidecar["object_positions_world"])
+
+
+def test_hand_out_of_frame_leaves_a_third_of_the_hand_outside(scene):
+    r, obs = _generate(scene, "hand_out_of_frame")
+    frames = r.sidecar["hand_out_of_frame_frames"]
+    assert len(frames) >= 3
+    T_cw = np.linalg.inv(obs.T_world_cam)
+    K = obs.intrinsics
+    for k in frames:
+        pc = np.asarray(r.sidecar["hand_joints_world"][k]) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        u, v = K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy
+        assert np.mean((u < 0) | (u > K.width - 1) | (v < 0) | (v > K.height - 1)) > 0.3
+    assert min(r.sidecar["hand_out_of_frame_silhouette"]) > 0.3
+    # the hand's pixels in those frames shrink against the clean rollout of the same seed
+    world, _ = scene
+    clean = SimVideoModel(world, FlawRates.none()).generate(world.copy_data(), stacking_proposal(), seed=21)
+
+    def hand_px(frames, k):  # before the grasp only the hand changes the picture
+        return int((np.abs(frames[k].astype(int) - frames[0].astype(int)).max(axis=-1) > 30).sum())
+
+    assert all(hand_px(r.frames, k) < 0.75 * hand_px(clean.frames, k) for k in frames)

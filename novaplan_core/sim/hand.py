@@ -10,6 +10,7 @@ thumb). Lengths are metres for ``scale`` = 1 (an adult hand, ~0.19 m long).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import mujoco
@@ -51,14 +52,19 @@ def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
-def hand_joints_local(grip: float, scale: float = 1.0) -> np.ndarray:
+def hand_joints_local(grip: float, scale: float = 1.0, finger_grips: Mapping[str, float] | None = None) -> np.ndarray:
     """(21, 3) joint positions in the hand frame, metres.
 
     Args:
         grip: 0 = relaxed open hand, 1 = closed power grip. Fingers flex toward +z.
         scale: isotropic size factor.
+        finger_grips: per-finger grip overriding ``grip`` (e.g. {"index": 0.0} with grip 1.1: a
+            pointing hand, the other fingers curled); keys from FINGERS.
     """
-    g = float(np.clip(grip, 0.0, 1.2))
+    over = dict(finger_grips or {})
+    if set(over) - set(FINGERS):
+        raise ValueError(f"unknown finger(s) {sorted(set(over) - set(FINGERS))}; known: {list(FINGERS)}")
+    g = float(np.clip(over.get("thumb", grip), 0.0, 1.2))
     joints = np.zeros((21, 3))
     # Thumb: from the carpal base, abducted toward +y and opposing toward +z as it closes.
     cmc = np.array([0.025, 0.022, 0.012])
@@ -74,6 +80,7 @@ def hand_joints_local(grip: float, scale: float = 1.0) -> np.ndarray:
         joints[2 + k] = p
     flex_axis = np.array([0.0, -1.0, 0.0])  # rotating +x toward +z
     for f, base in zip(("index", "middle", "ring", "pinky"), (5, 9, 13, 17)):
+        g = float(np.clip(over.get(f, grip), 0.0, 1.2))
         p = _MCP[f].copy()
         joints[base] = p
         d = np.array([1.0, 0.0, 0.0])
@@ -97,10 +104,12 @@ class HandState:
     """(4, 4) hand (palm) frame to world."""
     grip: float
     scale: float = 1.0
+    finger_grips: Mapping[str, float] | None = None
+    """Per-finger grips overriding ``grip`` (see ``hand_joints_local``)."""
 
     def joints_world(self) -> np.ndarray:
         """(21, 3) joint positions in the world frame, metres."""
-        local = hand_joints_local(self.grip, self.scale)
+        local = hand_joints_local(self.grip, self.scale, self.finger_grips)
         return local @ self.T_world_hand[:3, :3].T + self.T_world_hand[:3, 3]
 
 

@@ -1,19 +1,27 @@
-"""The simulated tabletop: FR3 + parallel-jaw gripper, table, front RGB-D camera, blocks.
+"""The simulated tabletop: FR3 + parallel-jaw gripper, table, front RGB-D camera, blocks, props.
 
 Built with ``mujoco.MjSpec``. World frame = robot base frame; the table top is
 z = 0. The front camera imitates a RealSense D455 colour stream at 640x480 with
 aligned metric depth (pinhole, square pixels, principal point at the centre).
+Props (containers, drawers, bases, parts, a watering can, a pot: ``sim.props``) are
+added after the blocks, so the default scene and its qpos layout do not change.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
+from novaplan_core.errors import ConfigError
 from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS, JOINT_TORQUE_LIMITS, load_fr3_spec
+
+if TYPE_CHECKING:
+    from novaplan_core.sim.props import Prop
 
 IMAGE_WIDTH = 640
 """Camera image width, pixels."""
@@ -101,6 +109,8 @@ class SceneInfo:
     """Body names of the blocks, e.g. "block_red"."""
     arm_joints: tuple[str, ...] = ARM_JOINTS
     finger_joints: tuple[str, str] = ("finger_left", "finger_right")
+    prop_names: tuple[str, ...] = ()
+    """Names of the props, in build order (e.g. "cup_yellow", "drawer_green")."""
 
 
 def _add_gripper(spec: mujoco.MjSpec) -> None:
@@ -211,15 +221,23 @@ def _add_environment(spec: mujoco.MjSpec, block_colors: dict[str, tuple[float, f
     return tuple(names)
 
 
-def build_scene_spec(block_colors: dict[str, tuple[float, float, float]] | None = None) -> tuple[mujoco.MjSpec, SceneInfo]:
-    """Build the full tabletop spec (not compiled)."""
+def build_scene_spec(
+    block_colors: dict[str, tuple[float, float, float]] | None = None, props: Sequence[Prop] = (),
+) -> tuple[mujoco.MjSpec, SceneInfo]:
+    """Build the full tabletop spec (not compiled): robot, table, camera, blocks, then ``props``."""
     spec, source = load_fr3_spec()
     _arm_to_torque_motors(spec)
     _add_gripper(spec)
     names = _add_environment(spec, dict(block_colors or BLOCK_COLORS))
+    seen = set(names)
+    for prop in props:
+        if prop.name in seen:
+            raise ConfigError(f"two scene objects are named {prop.name!r}; give props distinct colours")
+        seen.add(prop.name)
+        prop.build(spec)
     for key in list(spec.keys):  # menagerie's keyframe no longer matches the qpos size
         spec.delete(key)
-    return spec, SceneInfo(robot_source=source, block_names=names)
+    return spec, SceneInfo(robot_source=source, block_names=names, prop_names=tuple(p.name for p in props))
 
 
 @dataclass
@@ -237,6 +255,19 @@ class SceneModel:
     block_qpos_adr: dict[str, int]
     camera_id: int
     tcp_site_id: int
+    props: dict[str, Prop] = field(default_factory=dict)
+    """Prop specs by name (their geometry: container clearance, drawer travel, sockets ...)."""
+    object_kinds: dict[str, str] = field(default_factory=dict)
+    """Kind of every named object: "block", "cup", "drawer", "slot", "fmb_base", "u", "bar", "arch",
+    "can", "pot"."""
+    object_colors: dict[str, str] = field(default_factory=dict)
+    """Colour name of every named object."""
+    object_body_ids: dict[str, int] = field(default_factory=dict)
+    """Main body of every named object (a drawer's is the sliding drawer, not the cabinet)."""
+    free_qpos_adr: dict[str, int] = field(default_factory=dict)
+    """qpos address of the free joint (pos xyz, quat wxyz) of every movable object: blocks, parts, can."""
+    slide_qpos_adr: dict[str, int] = field(default_factory=dict)
+    """qpos address of each drawer's slide joint (its opening, metres)."""
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -247,13 +278,39 @@ class SceneModel:
         return camera_pose()
 
 
-def compile_scene(block_colors: dict[str, tuple[float, float, float]] | None = None) -> SceneModel:
-    """Build and compile the tabletop; returns the model with its index tables."""
-    spec, info = build_scene_spec(block_colors)
+def compile_scene(
+    block_colors: dict[str, tuple[float, float, float]] | None = None, props: Sequence[Prop] = (),
+) -> SceneModel:
+    """Build and compile the tabletop; returns the model with its index tables.
+
+    Args:
+        block_colors: colour name -> RGB of the blocks (default: the four of BLOCK_COLORS).
+        props: scene props (``sim.props``), added after the blocks; default none (the original scene).
+    """
+    spec, info = build_scene_spec(block_colors, props)
     model = spec.compile()
     jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in info.arm_joints]
     fid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in info.finger_joints]
     blocks = {n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in info.block_names}
+    kinds = {n: "block" for n in blocks}
+    colors = {n: n[len("block_"):] for n in blocks}
+    body_ids = dict(blocks)
+    free = {n: int(model.jnt_qposadr[model.body_jntadr[b]]) for n, b in blocks.items()}
+    slide: dict[str, int] = {}
+    for prop in props:
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prop.name)
+        kinds[prop.name] = getattr(prop, "shape", prop.kind)
+        colors[prop.name] = prop.color
+        body_ids[prop.name] = bid
+        if model.body_jntnum[bid] == 1:
+            j = int(model.body_jntadr[bid])
+            adr = int(model.jnt_qposadr[j])
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                free[prop.name] = adr
+            elif model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                slide[prop.name] = adr
+                # a drawer starts at its configured opening after mj_resetData
+                model.qpos0[adr] = float(getattr(prop, "opening", 0.0))
     return SceneModel(
         model=model,
         info=info,
@@ -268,19 +325,46 @@ def compile_scene(block_colors: dict[str, tuple[float, float, float]] | None = N
         },
         camera_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "front"),
         tcp_site_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tcp"),
+        props={p.name: p for p in props},
+        object_kinds=kinds,
+        object_colors=colors,
+        object_body_ids=body_ids,
+        free_qpos_adr=free,
+        slide_qpos_adr=slide,
     )
 
 
-def reset_data(scene: SceneModel, data: mujoco.MjData, block_positions: dict[str, np.ndarray] | None = None) -> None:
-    """Put the arm at home with the gripper open and the blocks at the given xy (on the table)."""
+def reset_data(
+    scene: SceneModel, data: mujoco.MjData, block_positions: dict[str, np.ndarray] | None = None,
+    drawer_openings: dict[str, float] | None = None,
+) -> None:
+    """Put the arm at home with the gripper open, the movable objects where given and the drawers open as given.
+
+    Args:
+        block_positions: movable object name (a block, part or can) -> (3,) position (upright, unturned)
+            or (7,) pose (position, quat wxyz), world frame, metres. Others stay at their built pose.
+        drawer_openings: drawer name -> opening, metres (default: each drawer's configured opening).
+    """
     mujoco.mj_resetData(scene.model, data)
     data.qpos[scene.arm_qpos_adr] = HOME_QPOS
     data.qpos[scene.finger_qpos_adr] = GRIPPER_STROKE / 2.0
     data.ctrl[scene.finger_actuators] = GRIPPER_STROKE / 2.0
     for name, pos in (block_positions or {}).items():
-        adr = scene.block_qpos_adr[name]
-        data.qpos[adr:adr + 3] = pos
-        data.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
+        if name not in scene.free_qpos_adr:
+            raise ConfigError(f"unknown movable object {name!r}; known: {sorted(scene.free_qpos_adr)}")
+        adr = scene.free_qpos_adr[name]
+        pose = np.asarray(pos, dtype=float)
+        if pose.shape not in ((3,), (7,)):
+            raise ConfigError(f"pose of {name!r} has shape {pose.shape}; expected (3,) position or (7,) pos+quat")
+        data.qpos[adr:adr + 3] = pose[:3]
+        data.qpos[adr + 3:adr + 7] = pose[3:] / np.linalg.norm(pose[3:]) if len(pose) == 7 else [1, 0, 0, 0]
+    for name, opening in (drawer_openings or {}).items():
+        if name not in scene.slide_qpos_adr:
+            raise ConfigError(f"unknown drawer {name!r}; known: {sorted(scene.slide_qpos_adr)}")
+        travel = float(getattr(scene.props[name], "travel", 0.0))
+        if not 0.0 <= opening <= travel:
+            raise ConfigError(f"opening {opening} m of {name!r} is outside [0, {travel}] m")
+        data.qpos[scene.slide_qpos_adr[name]] = opening
     mujoco.mj_forward(scene.model, data)
 
 

@@ -22,18 +22,32 @@ WORKSPACE_XY = ((0.35, 0.62), (-0.25, 0.25))
 """Region of the table where blocks are laid out, ((x_min, x_max), (y_min, y_max)), metres."""
 
 
-def random_block_layout(names: tuple[str, ...], rng: np.random.Generator, min_gap: float = 0.10) -> dict[str, np.ndarray]:
-    """Non-overlapping block centres on the table (world frame, metres)."""
+PROP_MARGIN = 0.05
+"""Least distance from a randomly placed block's centre to a prop's footprint disc, metres
+(half the block's diagonal, 36 mm, plus room for fingers)."""
+
+
+def random_block_layout(
+    names: tuple[str, ...], rng: np.random.Generator, min_gap: float = 0.10,
+    keep_out: tuple[tuple[float, float, float], ...] = (),
+) -> dict[str, np.ndarray]:
+    """Non-overlapping block centres on the table (world frame, metres).
+
+    Args:
+        keep_out: (x, y, radius) discs (the props' footprints) the blocks stay PROP_MARGIN away from.
+    """
     (x0, x1), (y0, y1) = WORKSPACE_XY
     placed: dict[str, np.ndarray] = {}
     for name in names:
         for _ in range(1000):
             p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), BLOCK_SIZE / 2.0])
-            if all(np.linalg.norm(p[:2] - q[:2]) >= min_gap for q in placed.values()):
+            if all(np.linalg.norm(p[:2] - q[:2]) >= min_gap for q in placed.values()) and all(
+                    np.hypot(p[0] - cx, p[1] - cy) >= r + PROP_MARGIN for cx, cy, r in keep_out):
                 placed[name] = p
                 break
         else:
-            raise RuntimeError(f"could not place {name} with gap {min_gap} m in {WORKSPACE_XY}")
+            raise RuntimeError(f"could not place {name} with gap {min_gap} m in {WORKSPACE_XY} clear of "
+                               f"{len(keep_out)} prop footprints; pass a layout for this scene")
     return placed
 
 
@@ -44,14 +58,20 @@ class SimWorld:
     take it briefly to copy poses.
     """
 
-    def __init__(self, seed: int = 0, scene: SceneModel | None = None):
+    def __init__(self, seed: int = 0, scene: SceneModel | None = None, layout: dict[str, np.ndarray] | None = None,
+                 drawer_openings: dict[str, float] | None = None):
+        """Args:
+            seed: seeds the random block layout (unless ``layout`` is given).
+            scene: the compiled scene (default: the original four-block tabletop).
+            layout, drawer_openings: the first reset's object poses and drawer openings (see ``reset``).
+        """
         self.scene = scene or compile_scene()
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         self.rng = np.random.default_rng(seed)
         self._camera: RGBDCamera | None = None
-        self.reset(seed)
+        self.reset(seed, layout, drawer_openings)
 
     @property
     def camera(self) -> RGBDCamera:
@@ -59,11 +79,20 @@ class SimWorld:
             self._camera = RGBDCamera(self.model, self.scene.camera_id, IMAGE_WIDTH, IMAGE_HEIGHT)
         return self._camera
 
-    def reset(self, seed: int, layout: dict[str, np.ndarray] | None = None) -> None:
-        """Home the arm and lay the blocks out (randomly from ``seed`` unless given)."""
+    def reset(self, seed: int, layout: dict[str, np.ndarray] | None = None,
+              drawer_openings: dict[str, float] | None = None) -> None:
+        """Home the arm and lay the blocks out (randomly from ``seed`` unless given).
+
+        Args:
+            layout: movable object name -> (3,) position or (7,) pose (see ``scene.reset_data``).
+            drawer_openings: drawer name -> opening, metres (default: as the props were built).
+        """
         rng = np.random.default_rng(seed)
+        keep_out = tuple(p.footprint() for p in self.scene.props.values())
         with self.lock:
-            reset_data(self.scene, self.data, layout or random_block_layout(self.scene.info.block_names, rng))
+            reset_data(self.scene, self.data,
+                       layout or random_block_layout(self.scene.info.block_names, rng, keep_out=keep_out),
+                       drawer_openings)
             # Let contacts settle so the first observation is at rest.
             for _ in range(50):
                 mujoco.mj_step(self.model, self.data)
@@ -93,6 +122,21 @@ class SimWorld:
         adr = self.scene.block_qpos_adr[name]
         with self.lock:
             return self.data.qpos[adr:adr + 3].copy(), self.data.qpos[adr + 3:adr + 7].copy()
+
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth (position (3,), quat wxyz (4,)) of any named object's body. Never used for decisions."""
+        if name not in self.scene.object_body_ids:
+            raise KeyError(f"unknown object {name!r}; known: {sorted(self.scene.object_body_ids)}")
+        b = self.scene.object_body_ids[name]
+        with self.lock:
+            return self.data.xpos[b].copy(), self.data.xquat[b].copy()
+
+    def drawer_opening(self, name: str) -> float:
+        """Ground truth opening of a drawer, metres."""
+        if name not in self.scene.slide_qpos_adr:
+            raise KeyError(f"unknown drawer {name!r}; known: {sorted(self.scene.slide_qpos_adr)}")
+        with self.lock:
+            return float(self.data.qpos[self.scene.slide_qpos_adr[name]])
 
     def copy_data(self) -> mujoco.MjData:
         """A snapshot of the live state (for imagination and collision checks)."""
