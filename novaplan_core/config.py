@@ -100,7 +100,9 @@ class HandCalibrationConfig:
     epsilon_grasp: float = 0.9
     """epsilon: new-mask-area ratio marking the interaction interval, grasp mode."""
     epsilon_non_prehensile: float = 0.95
-    """epsilon for non-prehensile (poke) mode."""
+    """epsilon for non-prehensile (poke) mode: the literal new-area rule when the push moves the object
+    that far; a shorter push (a 2 cm nudge of a 5 cm block never reaches 0.95) uses 1 - epsilon (5% new
+    area), the reading that fits the paper's reason for raising epsilon ("the object motion is smaller")."""
     finger_consensus_tol: float = 0.03
     """Grasp-mode candidates whose scale exceeds the fingers' median by more than this are not contacts (inf = paper's plain max)."""
     fingertip_radius_px: int = 15

@@ -56,3 +56,26 @@ def test_a_slip_is_caught_by_the_critic_and_recovered(tmp_path):
     assert verdicts[0]["success"] is False and verdicts[0]["ground_truth_steps"] == 0
     assert verdicts[1]["success"] is True and verdicts[1]["ground_truth_steps"] == 1
     assert res.recoveries == 1 and res.recoveries_succeeded == 1 and res.executed_steps == 2
+
+
+@pytest.mark.slow
+def test_a_block_left_off_centre_is_pushed_back_with_the_index_finger(tmp_path):
+    world = SimWorld(0)
+    runner = EpisodeRunner(world, make_task("block_stacking", 0), AutoSupervisor(), NovaPlanConfig(),
+                           runs_root=tmp_path, seed=0, injections=parse_injections(["misplace@1"]))
+    res = runner.run(max_steps=2)
+    events = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
+    inj = next(e for e in events if e["kind"] == "injected")
+    assert inj["failure"] == "misplace" and 0.02 - 1e-6 <= inj["moved_m"] <= 0.03 + 1e-6
+    verdicts = [e for e in events if e["kind"] == "verified"]
+    assert verdicts[0]["success"] is False
+    mode = next(e for e in events if e["kind"] == "recovery_mode")
+    assert mode["mode"] == "non_prehensile" and mode["finger"] == "index"
+    assert mode["prompt_P"].rstrip().endswith("CONTACT FINGER: index")
+    attempt = runner.log.dir / "step_002" / "recovery" / "attempt_001"
+    assert (attempt / "annotated.png").exists() and (attempt / "recovery.json").exists()
+    grounded = [e for e in events if e["kind"] == "grounded"]
+    assert grounded[-1]["mode"] == "non_prehensile"
+    # the push put it back: ground truth says blue rests on red again
+    assert verdicts[1]["ground_truth_steps"] == 1, verdicts[1]
+    assert res.recoveries_succeeded == 1

@@ -348,7 +348,12 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
         Ts_cam_hand=np.full((T, 4, 4), np.nan), frame_indices=np.zeros(0, dtype=np.int64), out_of_frame=np.full(T, np.nan),
     )
     try:
-        t0, t1 = interaction_interval(M, cfg.epsilon_grasp if grasp else cfg.epsilon_non_prehensile,
+        eps = cfg.epsilon_grasp
+        if not grasp:  # the literal rule when the push moves the object that far, else its 1 - epsilon reading
+            eps = cfg.epsilon_non_prehensile
+            if M.any() and new_area_ratios(M, 0).max() < eps:
+                eps = 1.0 - cfg.epsilon_non_prehensile
+        t0, t1 = interaction_interval(M, eps,
                                       end_reference=end_reference or ("final_new" if mode == "grasp" else "final"))
     except CalibrationError as e:
         return HandFlowResult(rejection_reason=str(e), **reject)

@@ -9,10 +9,13 @@ what the imaginer's optional ``max_workers()`` reports.
 
 from __future__ import annotations
 
+import hashlib
 import threading
+from collections import OrderedDict
 from typing import Any, Protocol
 
 import mujoco
+import numpy as np
 
 from novaplan_core.backends.protocols import ProgressCallback, VideoModel, VideoRequest
 from novaplan_core.errors import BackendPayloadError, ConfigError, RenderError
@@ -56,6 +59,10 @@ class Imaginer(Protocol):
     ) -> Rollout: ...
 
 
+IMAGINED_MEMORY = 256
+"""Last frames the simulated imaginer remembers the scene state of (for first-last-frame recovery)."""
+
+
 class SimImaginer:
     """The embedded simulated video model (it renders from the scene state).
 
@@ -79,6 +86,41 @@ class SimImaginer:
         self._lock = threading.Lock()
         self._free: list[SimVideoModel] = [video]
         self._made = 1
+        self._imagined: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+    @staticmethod
+    def _key(frame: np.ndarray) -> bytes:
+        return hashlib.sha1(np.ascontiguousarray(frame).tobytes()).digest()
+
+    def _remember(self, state: mujoco.MjData, rollout: Rollout) -> None:
+        """The scene state the rollout's last frame shows (for first-last-frame conditioning on it)."""
+        side = rollout.sidecar or {}
+        scene = self.video.world.scene
+        q = np.array(state.qpos, dtype=float)
+        for name, poses in (side.get("object_poses_world") or {}).items():
+            if name in scene.free_qpos_adr and poses:
+                adr = scene.free_qpos_adr[name]
+                q[adr:adr + 7] = poses[-1]
+        for name, openings in (side.get("drawer_opening_m") or {}).items():
+            if name in scene.slide_qpos_adr and openings:
+                q[scene.slide_qpos_adr[name]] = openings[-1]
+        with self._lock:
+            self._imagined[self._key(rollout.frames[-1])] = q
+            while len(self._imagined) > IMAGINED_MEMORY:
+                self._imagined.popitem(last=False)
+
+    def target_state_for(self, goal_frame: np.ndarray) -> np.ndarray:
+        """The scene state behind a goal frame this model imagined (a simulated model conditions on its own frames).
+
+        Raises:
+            ConfigError: the frame is not one of the last frames this imaginer rendered recently.
+        """
+        with self._lock:
+            q = self._imagined.get(self._key(goal_frame))
+        if q is None:
+            raise ConfigError("the simulated video model can condition only on a last frame it imagined itself "
+                              f"(it remembers the last {IMAGINED_MEMORY}); this goal frame is not one of them")
+        return q.copy()
 
     @property
     def models_made(self) -> int:
@@ -103,9 +145,13 @@ class SimImaginer:
             self._free.append(video)
 
     def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id, progress=None) -> Rollout:
+        target = self.target_state_for(proposal.goal_frame) if proposal.goal_frame is not None else None
         video = self._checkout()
         try:
-            return video.generate(state, proposal, seed, num_frames=num_frames, rollout_id=rollout_id, fps=fps)
+            r = video.generate(state, proposal, seed, num_frames=num_frames, rollout_id=rollout_id, fps=fps,
+                               target_state=target)
+            self._remember(state, r)
+            return r
         except Exception as exc:
             if type(exc).__module__.startswith("OpenGL"):  # PyOpenGL's EGL/GL errors
                 raise RenderError(

@@ -43,6 +43,7 @@ from novaplan_core.planning.images import grid_image
 from novaplan_core.planning.imagination import Imaginer, SimImaginer
 from novaplan_core.planning.outputs import write_execution_step
 from novaplan_core.planning.planner import OfflinePlanner, Planner, RankCandidate, StepTarget
+from novaplan_core.planning.poke_grounding import ground_poke
 from novaplan_core.planning.rollout_pool import generate_rollouts, resolve_max_workers
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
@@ -332,15 +333,26 @@ class EpisodeRunner:
         hand: HandFlowResult | None = None
         track: HandTrack | None = None
         simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
-        if (evaluation["should_switch_to_hand"] or not evaluation["valid"]) and (
-                simulated_hand or self.hand_backend is not None):
+        poke = proposal.mode == "non_prehensile"
+        if poke and not (simulated_hand or self.hand_backend is not None):
+            raise TrackingError("a push is grounded through hand flow, and no hand estimator is available")
+        if poke or ((evaluation["should_switch_to_hand"] or not evaluation["valid"]) and (
+                simulated_hand or self.hand_backend is not None)):
             if self.hand_backend is not None:
                 track = hand_track_from_frames(self.hand_backend.estimate(live.frames, obs.intrinsics), len(live.frames))
             else:
                 est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
                 track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
-            hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand)
+            hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand,
+                                       mode="non_prehensile" if poke else "grasp",
+                                       contact_finger=proposal.contact_finger if poke else None)
         record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
+        if poke:  # non-prehensile mode: the pushing fingertip is the motion, whatever the object flow says
+            assert hand is not None
+            if not hand.valid:
+                raise TrackingError(f"push rollout {chosen.rollout_id}: hand flow rejected: {hand.rejection_reason}")
+            record = {**record, "selected_flow": "hand", "selected_is_hand": True, "selected_is_object": False,
+                      "reason": "non-prehensile recovery: the contact finger's calibrated path is the push"}
         selected = record["selected_flow"]
         self.log.event("flow_switch", step, rollout_id=chosen.rollout_id, **record)
         if selected == "none":
@@ -351,6 +363,22 @@ class EpisodeRunner:
         q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
         x_ref = self.kin.fk(q_mid)[:3, 0]
         park = self.kin.fk(HOME_QPOS)
+        if poke:
+            assert hand is not None
+            shift = None
+            c0 = analysis.object_surface_centroid(0, obs.T_world_cam, obs.intrinsics)
+            c1 = analysis.object_surface_centroid(len(analysis.masks) - 1, obs.T_world_cam, obs.intrinsics)
+            if analysis.flow.valid and c0 is not None and c1 is not None:
+                shift = c1 - c0
+            grounded = ground_poke(hand, obs, target, self.cfg, record, T_world_park=park, x_ref=x_ref,
+                                   object_shift=shift)
+            self.log.write_image(step, "flow.png", analysis.flow_image)
+            self._emit("grounded", step,
+                       {"flow_source": "hand", "mode": "non_prehensile", "flow_switch": record,
+                        "hand_flow": hand.record(), "depth_calibration": analysis.calibration.__dict__},
+                       flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp, hand_flow=hand,
+                       hand_track=track, analysis=analysis)
+            return analysis, grounded
         if selected == "hand" and hand is not None:
             contact = contact_points_world(hand, obs.T_world_cam, motion_onset(analysis, hand))
             choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
@@ -395,8 +423,9 @@ class EpisodeRunner:
         rot = np.zeros(9)
         mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
         T_world_obj[:3, :3] = rot.reshape(3, 3)
-        carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
-                                support=ignore[1] if len(ignore) > 1 else None)
+        carried = None if proposal.mode == "non_prehensile" else CarriedObject(
+            body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
+            support=ignore[1] if len(ignore) > 1 else None)
         report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
                                   base_data=base, carried=carried)
         sd = self.log.step_dir(step)
@@ -407,6 +436,29 @@ class EpisodeRunner:
                    {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
                    traj=traj, safety=report)
         return traj, report
+
+    def _recovery(self, step: int, obs: Observation, failed: tuple[Proposal, StepTarget], attempt: int,
+                  regular: Proposal) -> Proposal:
+        """After a failed step: the planner picks grasp (a normal step again) or a push toward the target frame."""
+        failed_proposal, target = failed
+        plan = self.planner.recovery_mode(obs, target, failed_proposal)
+        rec_dir = self.log.step_dir(step) / "recovery" / f"attempt_{attempt:03d}"
+        rec_dir.mkdir(parents=True, exist_ok=True)
+        record = {"attempt": attempt, "mode": plan.mode, "action": plan.action, "summary": plan.discrepancy_summary,
+                  "why": plan.why_this_mode, "object": plan.object_name, "contact_px": plan.contact_px,
+                  "finger": plan.finger, "prompt_P": plan.video_prompt, "failed_action": failed_proposal.action}
+        self.log.write_json(rec_dir / "recovery.json", record)
+        self.log.write_image(step, f"recovery/attempt_{attempt:03d}/target.png", target.frame)
+        if plan.annotated is not None:
+            self.log.write_image(step, f"recovery/attempt_{attempt:03d}/annotated.png", plan.annotated)
+        self._emit("recovery_mode", step, record, plan=plan, annotated=plan.annotated)
+        self.progress(f"step {step}: recovery attempt {attempt}: {plan.mode} ({plan.why_this_mode})")
+        if plan.mode != "non_prehensile":
+            return regular
+        return Proposal(
+            action=plan.action, track_object=failed_proposal.track_object, target_object=failed_proposal.target_object,
+            reasoning=f"recovery attempt {attempt}: {plan.discrepancy_summary}", mode="non_prehensile",
+            contact_finger=plan.finger, video_prompt=plan.video_prompt, goal_frame=target.frame)
 
     def _execute(self, step: int, proposal: Proposal, traj: JointTrajectory) -> Any:
         """Run the validated trajectory on the simulated FR3, with any failure injected at this step."""
@@ -464,6 +516,8 @@ class EpisodeRunner:
             last_failed = False
             history: list[Proposal] = []
             constraint = None
+            failed: tuple[Proposal, StepTarget] | None = None
+            attempts = 0
             while step < max_steps:
                 step += 1
                 self._check_stop()
@@ -480,6 +534,9 @@ class EpisodeRunner:
                                             remaining_horizon=remaining)
                 constraint = pset.constraint
                 proposal = pset.proposals[0]
+                if last_failed and failed is not None and not pset.finished:
+                    attempts += 1
+                    proposal = self._recovery(step, obs, failed, attempts, proposal)
                 self.log.event("proposal", step, **proposal.record(), planner=getattr(self.planner, "name", "?"),
                                constraint=constraint.to_text(), notes=list(pset.notes))
                 if pset.finished:
@@ -542,6 +599,10 @@ class EpisodeRunner:
                 verdict: Verdict = self.planner.verify(obs, after, target, proposal)
                 if verdict.success:
                     history.append(proposal)
+                    failed, attempts = None, 0
+                else:
+                    step_proposal = proposal if proposal.mode != "non_prehensile" else failed[0] if failed else proposal
+                    failed = (step_proposal, target)
                 timing["verify_s"] = time.time() - t
                 truth = self.task.steps_succeeded(self.world)
                 self._emit("verified", step, {"success": verdict.success, "reason": verdict.reason,

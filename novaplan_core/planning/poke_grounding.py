@@ -1,15 +1,19 @@
 """Non-prehensile recovery: the calibrated contact fingertip of a poke video becomes a straight push.
 
 In non-prehensile mode hand flow calibrates the designated contact finger (the one
-the prompt P tied to the red star). The robot pushes with its closed fingers: the TCP
-comes down behind the contact point, at a height within the object's side, and
-follows the fingertip's path from the first contact (t_start) to the end of the
-push (t_end) projected onto one straight line (the paper's single straight push),
-then backs off and rises. Nothing is carried, so no grasp is taken.
+the prompt P tied to the red star). Its path from the first contact (t_start) to the
+end of the push (t_end), projected onto one straight horizontal line (the paper's
+single straight push), gives the push direction and length. The robot pushes with
+its closed fingers: the TCP comes down behind the live object's back face (measured
+on its perceived points along that direction, which is sturdier than the fingertip's
+absolute position: the calibration snaps the tip to the mean object point under it,
+biased toward the camera), at a height within the object's side, pushes by the
+fingertip's travel, then backs off and rises. Nothing is carried, so no grasp is taken.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from novaplan_core.config import NovaPlanConfig
@@ -32,10 +36,10 @@ POKE_MIN_PUSH_M = 0.005
 """A fingertip path shorter than this is no push, metres."""
 POKE_BACKOFF_M = 0.02
 """After the push the gripper backs off this far before rising, metres."""
+TOP_FACE_BAND_M = 0.01
+"""Points within this of the object's top height outline its footprint, metres."""
 PAD_HALF_DEPTH_M = 0.011
 """Closed pads: distance from the TCP to the pad face that touches the object, metres."""
-FINGER_TIP_RADIUS_M = 0.0085
-"""The human fingertip's centre is this far from the surface it touches, metres."""
 
 
 def push_line(hand: HandFlowResult, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
@@ -62,20 +66,54 @@ def push_line(hand: HandFlowResult, T_world_cam: np.ndarray) -> tuple[np.ndarray
 
 
 def ground_poke(hand: HandFlowResult, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig,
-                switch_record: dict, *, T_world_park: np.ndarray | None = None) -> GroundedMotion:
-    """TCP waypoints of one straight push along the calibrated contact fingertip's path."""
+                switch_record: dict, *, T_world_park: np.ndarray | None = None,
+                x_ref: np.ndarray | None = None, object_shift: np.ndarray | None = None) -> GroundedMotion:
+    """TCP waypoints of one straight push of ``target`` by the calibrated contact fingertip's travel.
+
+    Args:
+        x_ref: preferred world direction of the tool x axis (the pads are symmetric, so the
+            yaw is chosen of the two that keeps the wrist nearer it); None: no preference.
+        object_shift: (3,) the object's displacement over the video from its (valid) object
+            flow, world frame: when given, the push's direction and length (what the video
+            shows the object do); else the contact fingertip's travel.
+
+    Raises:
+        TrackingError: invalid or non-push hand flow, or no object points to push.
+    """
     T_wc = obs.T_world_cam
-    contact, d, length, frames = push_line(hand, T_wc)
-    base_z = float(np.percentile(target.points[:, 2], 5)) if len(target.points) else 0.0
+    _, d, length, frames = push_line(hand, T_wc)
+    if object_shift is not None:
+        shift = np.array([object_shift[0], object_shift[1], 0.0])
+        if float(np.linalg.norm(shift)) >= POKE_MIN_PUSH_M:
+            length = float(np.linalg.norm(shift))
+            d = shift / length
+    pts = np.asarray(target.points, dtype=float)
+    if len(pts) < 10:
+        raise TrackingError(f"the {target.name} shows {len(pts)} points; need >= 10 to place the push")
+    base_z = float(np.percentile(pts[:, 2], 5))
     z = max(POKE_MIN_HEIGHT_M, base_z + POKE_HEIGHT_FRACTION * (target.top_z - base_z))
-    # The pad face, not the TCP, touches where the fingertip's surface did.
-    touch = contact + d * FINGER_TIP_RADIUS_M
-    start = touch - d * (PAD_HALF_DEPTH_M + POKE_STANDOFF_M)
-    end = touch - d * PAD_HALF_DEPTH_M + d * length
+    # The object's footprint from its top-face points: centre, face normals, half extents.
+    top = pts[pts[:, 2] > target.top_z - TOP_FACE_BAND_M][:, :2]
+    if len(top) < 10:
+        top = pts[:, :2]
+    (cx, cy), (w, h), ang = cv2.minAreaRect(top.astype(np.float32))
+    a = np.radians(ang)
+    axes = [(np.array([np.cos(a), np.sin(a)]), w / 2), (np.array([-np.sin(a), np.cos(a)]), h / 2)]
+    # The face the push presses on: the one whose outward normal points most against d.
+    n, half = max(((s * ax, hl) for ax, hl in axes for s in (-1.0, 1.0)), key=lambda t: float(-t[0] @ d[:2]))
+    cos_nd = max(float(-n @ d[:2]), 0.3)
+    centre = np.array([cx, cy])
+    touch2 = centre - d[:2] * (half / cos_nd)  # where the line through the centre along d leaves that face
+    touch = np.array([*touch2, z])
+    # The TCP runs along d; the pads' edge (tool y) faces the pressed face squarely.
+    lead = PAD_HALF_DEPTH_M / cos_nd
+    start = touch - d * (lead + POKE_STANDOFF_M)
+    end = touch - d * lead + d * length
     start[2] = end[2] = z
-    # Tool z down; the closing axis across the push so both pads' faces push together.
-    R = np.column_stack([np.cross([0.0, 0.0, -1.0], d), d, [0.0, 0.0, -1.0]])
-    R[:, 0] = np.cross(R[:, 1], R[:, 2])
+    y_tool = np.array([-n[0], -n[1], 0.0])
+    R = np.column_stack([np.cross(y_tool, [0.0, 0.0, -1.0]), y_tool, [0.0, 0.0, -1.0]])
+    if x_ref is not None and float(R[:, 0] @ x_ref) < 0:  # the same push with the hand turned half round
+        R[:, :2] *= -1.0
 
     def pose(p: np.ndarray) -> np.ndarray:
         T = np.eye(4)
@@ -85,8 +123,8 @@ def ground_poke(hand: HandFlowResult, obs: Observation, target: PerceivedObject,
     up = np.array([0.0, 0.0, POKE_APPROACH_HEIGHT_M])
     n_push = max(2, int(np.ceil((length + POKE_STANDOFF_M) / 0.01)))
     push = [pose(start + (end - start) * s) for s in np.linspace(0.0, 1.0, n_push)]
-    back = end - d * POKE_BACKOFF_M
-    Ts = [pose(start + up), *push, pose(back), pose(back + up)]
+    off = end - d * POKE_BACKOFF_M
+    Ts = [pose(start + up), *push, pose(off), pose(off + up)]
     labels = ["approach", *["push"] * n_push, "backoff", "retreat"]
     if T_world_park is not None:
         Ts.append(T_world_park)

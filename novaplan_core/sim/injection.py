@@ -4,8 +4,9 @@
 
 - ``slip``: once the carried object is lifted clear of its support, the grasp gives
   way: its friction drops and the fingers loosen to the open stroke, and it falls.
-- ``misplace``: after the step has settled, the object is knocked off its place and
-  lands on the table a few centimetres away (as if bumped on release).
+- ``misplace``: after the step has settled, the object is knocked off its place: when it
+  was set on a support it is left 2-3 cm off centre on it (a push can fix that); else it
+  lands on the table 5-8 cm away.
 - ``jam``: after the step has settled, the object is left tilted with one edge resting
   on the rim of what it was placed on (a part caught on a socket edge); physics then
   keeps it there or lets it settle. A push (non-prehensile poke) can seat it.
@@ -34,7 +35,9 @@ SLIP_LIFT_M = 0.03
 SLIP_FRICTION_FACTOR = 0.02
 """The slipping object's sliding friction is scaled by this for the rest of the step."""
 MISPLACE_DISTANCE_M = (0.05, 0.08)
-"""A misplaced object lands this far (uniform range) from where it was put, metres."""
+"""A misplaced object with no support lands this far (uniform range) from where it was put, metres."""
+MISPLACE_ON_SUPPORT_M = (0.02, 0.03)
+"""A misplaced object on a support is left this far (uniform range) off centre on it, metres."""
 JAM_TILT_DEG = 22.0
 """A jammed object is left tilted by this much about a horizontal axis, degrees."""
 
@@ -129,11 +132,14 @@ class Injector:
             half = self._half_height(body)
             if inj.kind == "misplace":
                 ang = self.rng.uniform(0, 2 * np.pi)
-                dist = self.rng.uniform(*MISPLACE_DISTANCE_M)
-                new = np.array([p[0] + dist * np.cos(ang), p[1] + dist * np.sin(ang), half + 0.002])
+                on_support = support is not None and p[2] > half + 0.01
+                dist = self.rng.uniform(*(MISPLACE_ON_SUPPORT_M if on_support else MISPLACE_DISTANCE_M))
+                z = p[2] + 0.002 if on_support else half + 0.002
+                new = np.array([p[0] + dist * np.cos(ang), p[1] + dist * np.sin(ang), z])
                 new[:2] = np.clip(new[:2], [0.33, -0.27], [0.64, 0.27])
                 w.data.qpos[adr:adr + 3] = new
-                w.data.qpos[adr + 3:adr + 7] = [np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]
+                if not on_support:
+                    w.data.qpos[adr + 3:adr + 7] = [np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]
                 record = {"failure": "misplace", "body": body, "moved_m": float(np.linalg.norm(new[:2] - p[:2]))}
             else:  # jam: tilted on the support's rim
                 axis_ang = self.rng.uniform(0, 2 * np.pi)
