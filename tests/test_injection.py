@@ -56,6 +56,14 @@ def test_a_slip_is_caught_by_the_critic_and_recovered(tmp_path):
     assert verdicts[0]["success"] is False and verdicts[0]["ground_truth_steps"] == 0
     assert verdicts[1]["success"] is True and verdicts[1]["ground_truth_steps"] == 1
     assert res.recoveries == 1 and res.recoveries_succeeded == 1 and res.executed_steps == 2
+    # NovaPlan's layout: the executed rollout of each step, as video, end frame and metric depth
+    from novaplan_core.backends.media import decode_mp4
+
+    sel = runner.log.dir / "step_002" / "selected_rollout"
+    video = decode_mp4((sel / "rgb_video_16fps.mp4").read_bytes(), what="selected rollout")
+    assert video.shape == (41, 480, 640, 3)
+    depth = np.load(sel / "end_frame_depth_m.npy")
+    assert depth.shape == (480, 640) and 0.5 < float(np.nanmedian(depth[depth > 0])) < 1.5
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from novaplan_core.backends.media import encode_mp4
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.episode import EpisodeLog, new_episode_id
 from novaplan_core.errors import (
@@ -323,6 +324,7 @@ class EpisodeRunner:
         )
         self._stage_s["regenerate_s"] = time.perf_counter() - t0
         analysis = analyze_rollout(live, obs, self.cfg)
+        self._write_selected(step, live, analysis)
         blocks = perceive_blocks(obs)
         target = blocks.get(colour_of(proposal.track_object))
         if target is None:
@@ -436,6 +438,18 @@ class EpisodeRunner:
                    {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
                    traj=traj, safety=report)
         return traj, report
+
+    def _write_selected(self, step: int, rollout: Rollout, analysis: RolloutAnalysis) -> None:
+        """NovaPlan's ``step_NNN/selected_rollout/``: the executed rollout's video, end frame and depth."""
+        out = self.log.step_dir(step) / "selected_rollout"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"rgb_video_{rollout.fps}fps.mp4").write_bytes(encode_mp4(rollout.frames, fps=rollout.fps))
+        self.log.write_image(step, "selected_rollout/end_frame_rgb.png", rollout.frames[-1])
+        np.save(out / "end_frame_depth_m.npy", analysis.depth_metric[-1].astype(np.float32))
+        self.log.write_json(out / "rollout.json", {
+            "rollout_id": rollout.rollout_id, "seed": rollout.seed, "backend": rollout.backend, "fps": rollout.fps,
+            "num_frames": int(len(rollout.frames)), "proposal": rollout.proposal.record(),
+            "depth_calibration": analysis.calibration.__dict__})
 
     def _recovery(self, step: int, obs: Observation, failed: tuple[Proposal, StepTarget], attempt: int,
                   regular: Proposal) -> Proposal:
