@@ -34,8 +34,9 @@ from novaplan_core.errors import (
 from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
 from novaplan_core.perception.hand_frames import hand_track_from_frames
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
+from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
-from novaplan_core.perception.scene_state import perceive_blocks
+from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
 from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning.grasp_choice import choose_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
@@ -66,6 +67,29 @@ from novaplan_core.types import Observation, Proposal, Rollout, Score
 Listener = Callable[["EpisodeEvent"], None]
 MAX_REGENERATIONS = 6
 """Fresh candidate batches per step before the episode gives up."""
+
+
+def scene_body(name: str) -> str:
+    """The simulated cell's body for an object name: "red block" -> block_red, "blue cup" -> cup_blue.
+
+    The safety layer's model of the cell uses it (the decision path never reads poses from it).
+    """
+    kind = receptacle_kind(name) or "block"
+    return f"{'cup' if kind == 'container' else kind}_{colour_of(name)}"
+
+
+def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None) -> PerceivedObject | None:
+    """What the carried object is set on: the named block, or a container's / slot's floor."""
+    if not target:
+        return None
+    if receptacle_kind(target) is None:
+        return blocks.get(colour_of(target))
+    rec = perceive_receptacle(obs, target)
+    if rec is None:
+        raise PerceptionError(f"the {target} is not visible in the live observation")
+    floor = rec.points[rec.points[:, 2] < rec.floor_z + 0.005]
+    return PerceivedObject(name=target, centroid=rec.centre, top_z=rec.floor_z, num_pixels=len(rec.points),
+                           points=floor if len(floor) else rec.points)
 
 
 @dataclass(frozen=True)
@@ -329,7 +353,7 @@ class EpisodeRunner:
         target = blocks.get(colour_of(proposal.track_object))
         if target is None:
             raise PerceptionError(f"the {proposal.track_object} is not visible in the live observation")
-        support = blocks.get(colour_of(proposal.target_object)) if proposal.target_object else None
+        support = _support(obs, blocks, proposal.target_object)
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta)
         hand: HandFlowResult | None = None
@@ -412,14 +436,14 @@ class EpisodeRunner:
 
     def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
         traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
-        ignore = [f"block_{colour_of(proposal.track_object)}"]
+        ignore = [scene_body(proposal.track_object)]
         if proposal.target_object:
-            ignore.append(f"block_{colour_of(proposal.target_object)}")
+            ignore.append(scene_body(proposal.target_object))
         base = self.world.copy_data()
         # The safety layer knows the cell (as a real one has a model of it): the held block
         # is checked at its pose relative to the grasp.
         body = ignore[0]
-        adr = self.world.scene.block_qpos_adr[body]
+        adr = self.world.scene.free_qpos_adr[body]
         T_world_obj = np.eye(4)
         T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
         rot = np.zeros(9)
@@ -480,8 +504,8 @@ class EpisodeRunner:
         inj = self.injector
         if inj is None or inj.at(step) is None:
             return self.controller.execute(traj, stop_event=self.stop_event, on_tick=pace)
-        body = f"block_{colour_of(proposal.track_object)}"
-        support = f"block_{colour_of(proposal.target_object)}" if proposal.target_object else None
+        body = scene_body(proposal.track_object)
+        support = scene_body(proposal.target_object) if proposal.target_object else None
         inj.begin_step(step, body)
 
         def tick(t_sim: float) -> None:

@@ -23,10 +23,12 @@ from novaplan_core.backends.schemas import FINISH_ACTION, schema_for
 from novaplan_core.config import PlannerConfig
 from novaplan_core.errors import BackendPayloadError, ConfigError, PerceptionError
 from novaplan_core.perception.pointcloud import project
+from novaplan_core.perception.props import perceive_receptacle
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks, perceive_object
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.planning.annotate import draw_contact_star
+from novaplan_core.planning.placement_rules import Placement, is_inside, placement_action, placement_goal
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
     Ordering,
@@ -257,13 +259,63 @@ class OfflinePlanner:
     def __init__(self, goal: str, cfg: PlannerConfig | None = None):
         self.goal = _check_goal(goal)
         self.cfg = cfg or PlannerConfig()
-        self.rules = RulePlanner(self.goal)
-        self.order = self.rules.order
+        self.receptacle_goal = placement_goal(self.goal)
+        """Block -> container/slot pairs when the goal puts blocks into things (else a stacking goal)."""
+        self.order: list[str] = []
+        if not self.receptacle_goal:
+            self.rules = RulePlanner(self.goal)
+            self.order = list(self.rules.order)
+
+    def _receptacle_state(self, obs: Observation) -> tuple[list[Placement], list[Placement], dict[str, PerceivedObject]]:
+        """(done, pending) placements of a receptacle goal, from the camera, and the blocks seen."""
+        blocks = perceive_blocks(obs)
+        done: list[Placement] = []
+        pending: list[Placement] = []
+        for p in self.receptacle_goal:
+            b, r = blocks.get(colour_of(p.block)), perceive_receptacle(obs, p.into)
+            (done if b is not None and r is not None and is_inside(b, r) else pending).append(p)
+        return done, pending, blocks
+
+    def _receptacle_structure(self, obs: Observation) -> TaskStructure:
+        done, pending, _ = self._receptacle_state(obs)
+        names = {p: f"put the {p.block} into the {p.into}" for p in self.receptacle_goal}
+        horizon = clamp_horizon(len(pending), self.cfg.min_horizon, self.cfg.max_horizon)
+        return TaskStructure(
+            subtasks=tuple(Subtask(i, names[p], p.into) for i, p in enumerate(pending)),
+            completed=tuple(names[p] for p in done), pending=tuple(names[p] for p in pending),
+            ordering_dependencies=(), is_coupled=False, plan_in_advance_allowed=True, horizon=horizon,
+            reasoning=f"{len(done)} of {len(names)} placements are seen done",
+            coupling_reason="each placement is independent of the others",
+        )
+
+    def _receptacle_propose(self, obs: Observation, n: int, history: Sequence[Proposal],
+                            constraint_context: ConstraintContext | None) -> ProposalSet:
+        done, pending, blocks = self._receptacle_state(obs)
+        in_place = [p.block for p in done]
+        if not pending:
+            reply = {"phase": "finishing", "dependency_analysis": "every placement is seen done", "valid_objects": [],
+                     "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "all placed"}]}
+            return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=in_place)
+        moves = [p for p in pending if colour_of(p.block) in blocks and perceive_receptacle(obs, p.into) is not None]
+        if not moves:
+            raise PerceptionError(f"cannot see the block and the receptacle of any pending placement (next: "
+                                  f"{pending[0].block} into the {pending[0].into}); blocks seen: {sorted(blocks)}")
+        reply = {
+            "phase": "approaching" if not done else "transporting", "dependency_analysis": "no ordering is needed",
+            "valid_objects": [p.block for p in moves],
+            "proposals": [{"action": placement_action(p.block, p.into), "track_object": p.block,
+                           "reasoning": f"{len(done)} of {len(self.receptacle_goal)} placements done; "
+                                        f"{p.block} into the {p.into}"} for p in moves],
+        }
+        return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=in_place,
+                                     target_objects={p.block: p.into for p in moves})
 
     def _placements(self) -> list[tuple[str, str]]:
         return list(zip(self.order[1:], self.order[:-1]))
 
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
+        if self.receptacle_goal:
+            return self._receptacle_structure(obs)
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         names = [f"put the {u} block on the {lo} block" for u, lo in self._placements()]
@@ -304,6 +356,8 @@ class OfflinePlanner:
         """
         if isinstance(remaining_horizon, bool) or not isinstance(remaining_horizon, int) or remaining_horizon < 1:
             raise ConfigError(f"remaining_horizon must be an int >= 1, got {remaining_horizon!r}")
+        if self.receptacle_goal:
+            return self._receptacle_propose(obs, n, history, constraint_context)
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         in_place = [_block(c) for c in self.order[:done + 1]]

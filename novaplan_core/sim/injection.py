@@ -159,7 +159,7 @@ class Injector:
 
     # -- helpers ------------------------------------------------------------------------------
     def _qadr(self, body: str) -> int:
-        table = getattr(self.world.scene, "block_qpos_adr", {})
+        table = getattr(self.world.scene, "free_qpos_adr", {})
         if body not in table:
             raise ConfigError(f"cannot inject into {body!r}: not a free object of the scene ({sorted(table)})")
         return int(table[body])

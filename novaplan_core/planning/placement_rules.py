@@ -1,0 +1,72 @@
+"""Offline planning for goals that put blocks into containers or slots (colour sorting, insertion).
+
+The goal text names the pairs: "... the red block into the red cup ..." explicitly, or
+"... into the cup of its (own / matching / same) colour" for every block colour it
+names. Whether a pair is done is read from the camera: the block's visible points
+lie within the receptacle's rim outline, below the height it would have standing on
+the rim.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from novaplan_core.perception.props import KINDS, PerceivedReceptacle
+from novaplan_core.perception.scene_state import PerceivedObject
+from novaplan_core.perception.segmentation import HSV_RANGES
+
+INSIDE_MARGIN_M = 0.004
+"""A block counts as inside when its centre is this far within the rim's outline, metres."""
+_COLOURS = "|".join(HSV_RANGES)
+_PAIR = re.compile(rf"\b({_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({_COLOURS}) ({'|'.join(KINDS)})\b")
+_MATCH = re.compile(rf"\b({'|'.join(KINDS)})s?\b[^.;]*\b(?:its|their|matching|same|own)\b[^.;]*\bcolou?r", re.I)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One block into one receptacle."""
+
+    block: str
+    """E.g. "red block"."""
+    into: str
+    """E.g. "red cup" or "blue slot"."""
+
+    @property
+    def kind(self) -> str:
+        return self.into.split()[-1]
+
+
+def placement_goal(goal: str) -> list[Placement]:
+    """The goal's block -> receptacle pairs, in the order named; [] when it names none."""
+    low = goal.lower()
+    pairs = [Placement(f"{b} block", f"{c} {k}") for b, c, k in _PAIR.findall(low)]
+    m = _MATCH.search(low)
+    if m is not None:
+        kind = m.group(1).lower()
+        for colour in re.findall(rf"\b({_COLOURS})\b", low):
+            p = Placement(f"{colour} block", f"{colour} {kind}")
+            if p not in pairs:
+                pairs.append(p)
+    return pairs
+
+
+def is_inside(block: PerceivedObject, receptacle: PerceivedReceptacle) -> bool:
+    """The block rests in the receptacle: centre within the rim outline, not perched on the rim."""
+    c, s = np.cos(receptacle.yaw_rad), np.sin(receptacle.yaw_rad)
+    d = block.centroid[:2] - receptacle.centre[:2]
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    hx, hy = receptacle.half_extent
+    within = abs(local[0]) < hx - INSIDE_MARGIN_M and abs(local[1]) < hy - INSIDE_MARGIN_M
+    return bool(within and block.top_z < receptacle.rim_z + 0.6 * (block.top_z - receptacle.floor_z))
+
+
+def placement_action(block: str, into: str) -> str:
+    """The action text for one placement (a human hand; the kind of receptacle picks the verb)."""
+    if into.endswith("slot"):
+        return (f"Reach to the {block}, grasp it from the top, lift it, carry it above the {into}, turn it square "
+                f"to the {into} and insert it straight down into the {into} until it rests on the bottom.")
+    return (f"Reach to the {block}, grasp it from the top, lift it, carry it above the {into}, and lower it "
+            f"straight down into the {into} until it rests on the bottom.")
