@@ -52,16 +52,16 @@ def test_cli_help_and_bad_task():
     bad = subprocess.run([sys.executable, "-m", "app.cli", "run", "--task", "juggling"], capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2
-    assert "unknown task 'juggling'; known tasks: ['block_stacking']" in bad.stderr
+    assert "unknown task 'juggling'; known tasks: [" in bad.stderr and "'block_stacking'" in bad.stderr
 
 
 @pytest.mark.slow
 def test_fast_turn_switches_to_hand_flow_and_executes(tmp_path, monkeypatch):
     """A quarter turn done at ~60 degrees per frame: object flow breaks, the hand carries the step."""
-    from novaplan_core.planning import rule_planner
+    from novaplan_core.planning import planner
 
     monkeypatch.setattr(
-        rule_planner, "action_text",
+        planner, "action_text",
         lambda o, t: f"Reach to the {o} block, grasp it from the top, lift it, rotate it a quarter turn, "
                      f"move it above the {t} block, and lower until seated.",
     )

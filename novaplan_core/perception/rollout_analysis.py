@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from novaplan_core.config import NovaPlanConfig
@@ -29,9 +30,18 @@ class RolloutAnalysis:
     flow_image: np.ndarray
     """(H, W, 3) uint8 tracks over the first frame."""
 
-    def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics) -> np.ndarray | None:
-        """Mean visible surface point of the tracked object at frame t, world frame (or None)."""
-        pts, _ = depth_to_points(self.depth_metric[t], intrinsics, mask=self.masks[t])
+    def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics, erode_px: int = 0) -> np.ndarray | None:
+        """Mean visible surface point of the tracked object at frame t, world frame (or None).
+
+        Args:
+            erode_px: first shrink the mask by this many pixels: generated depth is smeared
+                across silhouettes, which dominate a mostly hidden object's few pixels.
+        """
+        mask = self.masks[t]
+        if erode_px > 0:
+            k = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
+            mask = cv2.erode(mask.astype(np.uint8), k) > 0
+        pts, _ = depth_to_points(self.depth_metric[t], intrinsics, mask=mask)
         if len(pts) < 20:
             return None
         pts = transform_points(T_world_cam, pts)

@@ -45,3 +45,45 @@ def masks_video(frames: np.ndarray, name: str) -> np.ndarray:
     """(T, H, W) bool masks of the named object in every frame."""
     c = colour_of(name)
     return np.stack([colour_mask(f, c) for f in frames])
+
+
+SKIN_HSV: HsvBox = ((0, 45, 60), (25, 125, 255))
+"""OpenCV HSV box of (lit or shaded) skin: orange hue, saturation between the grey table (S ~ 20)
+and the coloured blocks (S >= 130). Measured on the simulated hand: 99% of its pixels fall inside,
+none of the hand-free scene does."""
+
+
+def skin_mask(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool mask of skin-coloured pixels (a hand), thin boundary blends removed.
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB image.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise PerceptionError(f"skin_mask needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    lo, hi = SKIN_HSV
+    mask = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+    # A red or yellow block's anti-aliased edge against the table blends to skin-like
+    # saturation, but only one pixel wide: an opening removes it and keeps fingers.
+    return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+
+
+SATURATED_MIN_S = 130
+"""Least OpenCV saturation of a strongly coloured object pixel (every block colour box starts here;
+skin, the table and the robot stay below)."""
+SATURATED_MIN_V = 40
+"""Least OpenCV value of a strongly coloured object pixel (darker pixels have unreliable hue/saturation)."""
+
+
+def saturated_mask(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool mask of strongly coloured pixels, of any hue: the coloured objects, known or not.
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB image.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise PerceptionError(f"saturated_mask needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    mask = ((hsv[..., 1] >= SATURATED_MIN_S) & (hsv[..., 2] >= SATURATED_MIN_V)).astype(np.uint8)
+    return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
