@@ -1,6 +1,7 @@
 """Offline planning for goals that put blocks into containers or slots (colour sorting, insertion).
 
-The goal text names the pairs: "... the red block into the red cup ..." explicitly, or
+The goal text names the pairs: "... the red block into the red cup ..." or "... the red
+block ... into the slot of the blue base" explicitly, or
 "... into the cup of its (own / matching / same) colour" for every block colour it
 names. Whether a pair is done is read from the camera: the block's visible points
 lie within the receptacle's rim outline, below the height it would have standing on
@@ -22,6 +23,7 @@ INSIDE_MARGIN_M = 0.004
 """A block counts as inside when its centre is this far within the rim's outline, metres."""
 _COLOURS = "|".join(HSV_RANGES)
 _PAIR = re.compile(rf"\b({_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({_COLOURS}) ({'|'.join(KINDS)})\b")
+_PAIR_OF = re.compile(rf"\b({_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({'|'.join(KINDS)}) of the ({_COLOURS})\b")
 _MATCH = re.compile(rf"\b({'|'.join(KINDS)})s?\b[^.;]*\b(?:its|their|matching|same|own)\b[^.;]*\bcolou?r", re.I)
 
 
@@ -43,6 +45,8 @@ def placement_goal(goal: str) -> list[Placement]:
     """The goal's block -> receptacle pairs, in the order named; [] when it names none."""
     low = goal.lower()
     pairs = [Placement(f"{b} block", f"{c} {k}") for b, c, k in _PAIR.findall(low)]
+    pairs += [Placement(f"{b} block", f"{c} {k}") for b, k, c in _PAIR_OF.findall(low)
+              if Placement(f"{b} block", f"{c} {k}") not in pairs]
     m = _MATCH.search(low)
     if m is not None:
         kind = m.group(1).lower()

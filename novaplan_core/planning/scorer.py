@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from novaplan_core.errors import ConfigError
+from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of, saturated_mask, skin_mask
@@ -135,10 +136,25 @@ def _check_video(frames: np.ndarray, masks: np.ndarray) -> None:
         raise ConfigError(f"frames {frames.shape} and masks {masks.shape} must be (T, H, W, 3) and (T, H, W)")
 
 
-def intended_destination(proposal: Proposal, scene: dict[str, PerceivedObject]) -> np.ndarray | None:
-    """Where the tracked object's visible-surface centroid should end up (world), if a target is named."""
+RECEPTACLE_SURFACE_HEIGHT = 0.7
+"""A block resting in a container or slot shows its visible surface this many block heights above the
+floor (the walls hide its lower part; on a block or the table it is about half)."""
+
+
+def intended_destination(proposal: Proposal, scene: dict[str, PerceivedObject],
+                         obs: Observation | None = None) -> np.ndarray | None:
+    """Where the tracked object's visible-surface centroid should end up (world), if a target is named.
+
+    On a block: one block height above the target's visible surface. Into a container or a
+    slot (``obs`` needed to see it): over the opening's centre, resting on its floor.
+    """
     if proposal.target_object is None:
         return None
+    if receptacle_kind(proposal.target_object) is not None:
+        rec = perceive_receptacle(obs, proposal.target_object) if obs is not None else None
+        if rec is None:
+            return None
+        return rec.centre + np.array([0.0, 0.0, RECEPTACLE_SURFACE_HEIGHT * BLOCK_SIZE])
     tgt = scene.get(colour_of(proposal.target_object))
     if tgt is None:
         return None
@@ -486,7 +502,7 @@ def score_rollout(
     if judged and contact < MIN_CONTACT_SHARE:
         return Score(rid, 0.1, False, f"physics: the object moves with no hand touching it "
                      f"(contact in {contact * 100:.0f}% of {judged} transport frames)", "physics", details)
-    dest = intended_destination(rollout.proposal, scene)
+    dest = intended_destination(rollout.proposal, scene, obs)
     if dest is None:
         return Score(rid, 0.3, True, "result: moved, but no target to check against", None, details)
     want = dest - p0
