@@ -74,7 +74,8 @@ def scene_body(name: str) -> str:
 
     The safety layer's model of the cell uses it (the decision path never reads poses from it).
     """
-    kind = receptacle_kind(name) or "block"
+    words = name.lower().replace("_", " ").split()
+    kind = receptacle_kind(name) or ("drawer" if "drawer" in words else "block")
     return f"{'cup' if kind == 'container' else kind}_{colour_of(name)}"
 
 
@@ -443,15 +444,17 @@ class EpisodeRunner:
         # The safety layer knows the cell (as a real one has a model of it): the held block
         # is checked at its pose relative to the grasp.
         body = ignore[0]
-        adr = self.world.scene.free_qpos_adr[body]
-        T_world_obj = np.eye(4)
-        T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
-        T_world_obj[:3, :3] = rot.reshape(3, 3)
-        carried = None if proposal.mode == "non_prehensile" else CarriedObject(
-            body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
-            support=ignore[1] if len(ignore) > 1 else None)
+        carried = None
+        if proposal.mode != "non_prehensile" and body in self.world.scene.free_qpos_adr:
+            adr = self.world.scene.free_qpos_adr[body]
+            T_world_obj = np.eye(4)
+            T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
+            T_world_obj[:3, :3] = rot.reshape(3, 3)
+            carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
+                                    support=ignore[1] if len(ignore) > 1 else None)
+        # An articulated object (a drawer) is not carried: its joint guides it and the gripper may touch it.
         report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
                                   base_data=base, carried=carried)
         sd = self.log.step_dir(step)

@@ -74,3 +74,25 @@ def placement_action(block: str, into: str) -> str:
                 f"to the {into} and insert it straight down into the {into} until it rests on the bottom.")
     return (f"Reach to the {block}, grasp it from the top, lift it, carry it above the {into}, and lower it "
             f"straight down into the {into} until it rests on the bottom.")
+
+
+_DRAWER = re.compile(rf"\b({_COLOURS}) handle\b")
+
+
+def drawer_goal(goal: str) -> list[str]:
+    """Drawers the goal asks to pull open, by handle colour in the order named ("green drawer"); [] if none."""
+    low = goal.lower()
+    if "drawer" not in low or not re.search(r"\b(pull|open)", low):
+        return []
+    out: list[str] = []
+    for colour in _DRAWER.findall(low):
+        if f"{colour} drawer" not in out:
+            out.append(f"{colour} drawer")
+    return out
+
+
+def drawer_action(drawer: str) -> str:
+    """The action text for pulling one drawer open by its handle."""
+    colour = drawer.split()[0]
+    return (f"Grasp the {colour} handle of the {drawer} and pull the drawer straight out until it is almost "
+            "fully open, then let go of the handle.")

@@ -28,7 +28,14 @@ from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks, perceive_object
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.planning.annotate import draw_contact_star
-from novaplan_core.planning.placement_rules import Placement, is_inside, placement_action, placement_goal
+from novaplan_core.planning.placement_rules import (
+    Placement,
+    drawer_action,
+    drawer_goal,
+    is_inside,
+    placement_action,
+    placement_goal,
+)
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
     Ordering,
@@ -261,8 +268,10 @@ class OfflinePlanner:
         self.cfg = cfg or PlannerConfig()
         self.receptacle_goal = placement_goal(self.goal)
         """Block -> container/slot pairs when the goal puts blocks into things (else a stacking goal)."""
+        self.drawers = [] if self.receptacle_goal else drawer_goal(self.goal)
+        """Drawers to pull open, in order, when the goal is about drawers."""
         self.order: list[str] = []
-        if not self.receptacle_goal:
+        if not self.receptacle_goal and not self.drawers:
             self.rules = RulePlanner(self.goal)
             self.order = list(self.rules.order)
 
@@ -275,6 +284,36 @@ class OfflinePlanner:
             b, r = blocks.get(colour_of(p.block)), perceive_receptacle(obs, p.into)
             (done if b is not None and r is not None and is_inside(b, r) else pending).append(p)
         return done, pending, blocks
+
+    def _drawers_pending(self, history: Sequence[Proposal]) -> tuple[list[str], list[str]]:
+        """(opened, still closed) drawers: a drawer counts as open once a step pulling it was verified."""
+        opened = {p.track_object for p in history}
+        done = [d for d in self.drawers if d in opened]
+        return done, [d for d in self.drawers if d not in opened]
+
+    def _drawer_structure(self, history: Sequence[Proposal]) -> TaskStructure:
+        done, pending = self._drawers_pending(history)
+        horizon = clamp_horizon(len(pending), self.cfg.min_horizon, self.cfg.max_horizon)
+        return TaskStructure(
+            subtasks=tuple(Subtask(i, f"pull the {d} open", d) for i, d in enumerate(pending)),
+            completed=tuple(f"pull the {d} open" for d in done), pending=tuple(f"pull the {d} open" for d in pending),
+            ordering_dependencies=(), is_coupled=False, plan_in_advance_allowed=True, horizon=horizon,
+            reasoning=f"{len(done)} of {len(self.drawers)} drawers opened", coupling_reason="independent drawers")
+
+    def _drawer_propose(self, obs: Observation, n: int, history: Sequence[Proposal],
+                        constraint_context: ConstraintContext | None) -> ProposalSet:
+        done, pending = self._drawers_pending(history)
+        if not pending:
+            reply = {"phase": "finishing", "dependency_analysis": "every drawer is open", "valid_objects": [],
+                     "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "all open"}]}
+            return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=done)
+        d = pending[0]
+        if int(colour_mask(obs.rgb, colour_of(d)).sum()) < 40:
+            raise PerceptionError(f"cannot see the handle of the {d}")
+        reply = {"phase": "approaching", "dependency_analysis": "no ordering is needed", "valid_objects": [d],
+                 "proposals": [{"action": drawer_action(d), "track_object": d,
+                                "reasoning": f"{len(done)} of {len(self.drawers)} drawers open; next the {d}"}]}
+        return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=done)
 
     def _receptacle_structure(self, obs: Observation) -> TaskStructure:
         done, pending, _ = self._receptacle_state(obs)
@@ -316,6 +355,8 @@ class OfflinePlanner:
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
         if self.receptacle_goal:
             return self._receptacle_structure(obs)
+        if self.drawers:
+            return self._drawer_structure(history)
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         names = [f"put the {u} block on the {lo} block" for u, lo in self._placements()]
@@ -358,6 +399,8 @@ class OfflinePlanner:
             raise ConfigError(f"remaining_horizon must be an int >= 1, got {remaining_horizon!r}")
         if self.receptacle_goal:
             return self._receptacle_propose(obs, n, history, constraint_context)
+        if self.drawers:
+            return self._drawer_propose(obs, n, history, constraint_context)
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         in_place = [_block(c) for c in self.order[:done + 1]]
