@@ -71,7 +71,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.world import SimWorld
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import make_task, make_world
+    from novaplan_core.tasks import make_task, world_for
 
     cfg = _config(args)
     if args.episodes < 1:
@@ -81,7 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for k in range(args.episodes):
         seed = args.seed + k
         task = make_task(args.task, seed)
-        world = world or make_world(task, seed)
+        world = world_for(task, seed, world)
         _progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed}")
         def progress(msg: str, k: int = k) -> None:
             _progress(f"  ep {k + 1}: {msg}")

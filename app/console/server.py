@@ -33,6 +33,7 @@ from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, OperatorSession
+from novaplan_core.tasks import make_task, make_world
 
 if TYPE_CHECKING:
     from novaplan_core.planning.loop import EpisodeEvent, EpisodeResult, EpisodeRunner
@@ -89,7 +90,7 @@ class ConsoleApp:
         self._cfg = cfg or NovaPlanConfig()
         self._runs_root = Path(runs_root)
         self._autostart = autostart
-        self._world = SimWorld(seed)
+        self._world = make_world(make_task(task_name, seed), seed)  # the task's scene, props included
         self._session = OperatorSession()
         self._session.listeners.append(self._on_request)
         self._progress_view: RolloutProgressView | None = None

@@ -67,7 +67,7 @@ def run_tasks_benchmark(
     """Run every task (or ``tasks``) ``trials`` times; returns the benchmark JSON object."""
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import TASKS, make_task, make_world
+    from novaplan_core.tasks import TASKS, make_task, world_for
 
     if trials < 1:
         raise ConfigError(f"--trials={trials} must be >= 1")
@@ -85,7 +85,7 @@ def run_tasks_benchmark(
         for k in range(trials):
             task = make_task(name, seed + k)
             steps_total = task.steps_total
-            world = world or make_world(task, seed + k)
+            world = world_for(task, seed + k, world)
             say(f"{name}: trial {k + 1}/{trials} (seed {seed + k})")
 
             def step_progress(msg: str, name: str = name) -> None:

@@ -230,10 +230,14 @@ class EpisodeRunner:
         """Tick callback: tell listeners the world moved, and keep sim time near wall time if asked."""
         t_wall0, t_sim0 = time.monotonic(), None
 
+        watch = getattr(self.task, "watch", None)
+
         def tick(t_sim: float) -> None:
             nonlocal t_sim0
             if t_sim0 is None:
                 t_sim0 = t_sim
+            if watch is not None:  # ground-truth bookkeeping of the task's success check (never a decision)
+                watch(self.world)
             self._emit("tick", step)
             if self.realtime_factor > 0:
                 ahead = (t_sim - t_sim0) / self.realtime_factor - (time.monotonic() - t_wall0)
@@ -545,7 +549,11 @@ class EpisodeRunner:
     def run(self, max_steps: int | None = None) -> EpisodeResult:
         """Run the episode to the goal, an abort or an error; ``max_steps`` caps the executed steps."""
         t0 = time.time()
-        self.world.reset(self.seed, layout=self.task.layout())
+        openings = getattr(self.task, "drawer_openings", None)
+        self.world.reset(self.seed, layout=self.task.layout(), drawer_openings=openings() if openings else None)
+        reset_watch = getattr(self.task, "reset_watch", None)
+        if reset_watch is not None:
+            reset_watch()
         self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name, goal=self.task.goal,
                        seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
         steps_done, recoveries, error, success = 0, 0, None, False

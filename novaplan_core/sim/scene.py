@@ -228,7 +228,7 @@ def build_scene_spec(
     spec, source = load_fr3_spec()
     _arm_to_torque_motors(spec)
     _add_gripper(spec)
-    names = _add_environment(spec, dict(block_colors or BLOCK_COLORS))
+    names = _add_environment(spec, dict(BLOCK_COLORS if block_colors is None else block_colors))
     seen = set(names)
     for prop in props:
         if prop.name in seen:
