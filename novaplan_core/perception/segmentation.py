@@ -14,6 +14,8 @@ HSV_RANGES: dict[str, tuple[HsvBox, ...]] = {
     "yellow": (((18, 130, 60), (34, 255, 255)),),
     "green": (((45, 130, 40), (85, 255, 255)),),
     "blue": (((100, 130, 40), (130, 255, 255)),),
+    "cyan": (((86, 130, 40), (99, 255, 255)),),
+    "purple": (((131, 130, 40), (160, 255, 255)),),
 }
 """Hue/saturation/value boxes per colour name. Skin (S ~ 100) and the grey table fall outside."""
 

@@ -74,9 +74,13 @@ def scene_body(name: str) -> str:
 
     The safety layer's model of the cell uses it (the decision path never reads poses from it).
     """
-    words = name.lower().replace("_", " ").split()
-    kind = receptacle_kind(name) or ("drawer" if "drawer" in words else "block")
+    words = name.lower().replace("_", " ").replace("-", " ").split()
+    kind = receptacle_kind(name) or next((k for w, k in _BODY_KINDS if w in words), "block")
     return f"{'cup' if kind == 'container' else kind}_{colour_of(name)}"
+
+
+_BODY_KINDS = (("drawer", "drawer"), ("can", "can"), ("u", "u"), ("bar", "bar"), ("arch", "arch"))
+"""Name word -> body kind of the simulated cell (``sim.props`` names bodies ``<kind>_<colour>``)."""
 
 
 def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None) -> PerceivedObject | None:

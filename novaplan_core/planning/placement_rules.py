@@ -96,3 +96,19 @@ def drawer_action(drawer: str) -> str:
     colour = drawer.split()[0]
     return (f"Grasp the {colour} handle of the {drawer} and pull the drawer straight out until it is almost "
             "fully open, then let go of the handle.")
+
+
+_CAN = re.compile(rf"\b({_COLOURS}) watering can\b")
+
+
+def pour_goal(goal: str) -> str | None:
+    """The watering can the goal asks to pour with ("cyan watering can"), or None."""
+    low = goal.lower()
+    m = _CAN.search(low)
+    return f"{m.group(1)} watering can" if m is not None and re.search(r"\b(water|pour|tilt)", low) else None
+
+
+def pour_action(can: str) -> str:
+    """The action text for watering the plant with the can."""
+    return (f"Pick up the {can} by its handle, carry it over the plant pot, tilt it so that water pours from "
+            "the spout onto the plant, tilt it back, and set it down upright on the table.")

@@ -35,6 +35,8 @@ from novaplan_core.planning.placement_rules import (
     is_inside,
     placement_action,
     placement_goal,
+    pour_action,
+    pour_goal,
 )
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
@@ -268,10 +270,12 @@ class OfflinePlanner:
         self.cfg = cfg or PlannerConfig()
         self.receptacle_goal = placement_goal(self.goal)
         """Block -> container/slot pairs when the goal puts blocks into things (else a stacking goal)."""
-        self.drawers = [] if self.receptacle_goal else drawer_goal(self.goal)
+        self.can = None if self.receptacle_goal else pour_goal(self.goal)
+        """The watering can to pour with, when the goal is watering."""
+        self.drawers = [] if self.receptacle_goal or self.can else drawer_goal(self.goal)
         """Drawers to pull open, in order, when the goal is about drawers."""
         self.order: list[str] = []
-        if not self.receptacle_goal and not self.drawers:
+        if not self.receptacle_goal and not self.drawers and not self.can:
             self.rules = RulePlanner(self.goal)
             self.order = list(self.rules.order)
 
@@ -284,6 +288,20 @@ class OfflinePlanner:
             b, r = blocks.get(colour_of(p.block)), perceive_receptacle(obs, p.into)
             (done if b is not None and r is not None and is_inside(b, r) else pending).append(p)
         return done, pending, blocks
+
+    def _pour_propose(self, obs: Observation, n: int, history: Sequence[Proposal],
+                      constraint_context: ConstraintContext | None) -> ProposalSet:
+        assert self.can is not None
+        if any(p.track_object == self.can for p in history):
+            reply = {"phase": "finishing", "dependency_analysis": "the plant was watered", "valid_objects": [],
+                     "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "watered"}]}
+            return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=[self.can])
+        if int(colour_mask(obs.rgb, colour_of(self.can)).sum()) < 40:
+            raise PerceptionError(f"cannot see the {self.can}")
+        reply = {"phase": "approaching", "dependency_analysis": "no ordering is needed", "valid_objects": [self.can],
+                 "proposals": [{"action": pour_action(self.can), "track_object": self.can,
+                                "reasoning": "water the plant, then put the can back upright"}]}
+        return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=[])
 
     def _drawers_pending(self, history: Sequence[Proposal]) -> tuple[list[str], list[str]]:
         """(opened, still closed) drawers: a drawer counts as open once a step pulling it was verified."""
@@ -357,6 +375,16 @@ class OfflinePlanner:
             return self._receptacle_structure(obs)
         if self.drawers:
             return self._drawer_structure(history)
+        if self.can:
+            watered = any(p.track_object == self.can for p in history)
+            todo_pour = () if watered else (f"water the plant with the {self.can}",)
+            return TaskStructure(
+                subtasks=tuple(Subtask(0, d, "plant pot") for d in todo_pour),
+                completed=() if todo_pour else (f"water the plant with the {self.can}",), pending=todo_pour,
+                ordering_dependencies=(), is_coupled=False,
+                plan_in_advance_allowed=True, horizon=clamp_horizon(len(todo_pour), self.cfg.min_horizon,
+                                                                    self.cfg.max_horizon),
+                reasoning="one pour", coupling_reason="a single step")
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         names = [f"put the {u} block on the {lo} block" for u, lo in self._placements()]
@@ -401,6 +429,8 @@ class OfflinePlanner:
             return self._receptacle_propose(obs, n, history, constraint_context)
         if self.drawers:
             return self._drawer_propose(obs, n, history, constraint_context)
+        if self.can:
+            return self._pour_propose(obs, n, history, constraint_context)
         blocks = perceive_blocks(obs)
         done = stack_height(self.order, blocks)
         in_place = [_block(c) for c in self.order[:done + 1]]

@@ -20,6 +20,7 @@ colour masks), its calibrated depth and the perceived live scene.
 from __future__ import annotations
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -141,6 +142,11 @@ RECEPTACLE_SURFACE_HEIGHT = 0.7
 floor (the walls hide its lower part; on a block or the table it is about half)."""
 
 
+def _round_trip(proposal: Proposal) -> bool:
+    """The action brings the object back near where it started (pouring with a can)."""
+    return bool(re.search(r"\b(pour|water|tilt)", proposal.action.lower())) and proposal.target_object is None
+
+
 def intended_destination(proposal: Proposal, scene: dict[str, PerceivedObject],
                          obs: Observation | None = None) -> np.ndarray | None:
     """Where the tracked object's visible-surface centroid should end up (world), if a target is named.
@@ -197,7 +203,13 @@ def visible_share(areas: np.ndarray, path: np.ndarray, idx: np.ndarray, T_world_
     return float(np.median(areas[idx] / expected))
 
 
-def hand_contact_share(frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, px_per_m: float) -> tuple[float, int]:
+HANDLED_CONTACT_RADIUS_M = 0.05
+"""Contact radius for objects held by a handle (a watering can): the hand grips a part of another
+colour, up to this far from the coloured body, metres."""
+
+
+def hand_contact_share(frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, px_per_m: float,
+                       radius_m: float = CONTACT_RADIUS_M) -> tuple[float, int]:
     """Share of the frames ``idx`` in which skin pixels touch the object's silhouette, and how many were judged.
 
     Args:
@@ -208,7 +220,7 @@ def hand_contact_share(frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, p
     """
     _check_scale(px_per_m)
     _check_video(frames, masks)
-    r = max(1, int(round(CONTACT_RADIUS_M * px_per_m)))
+    r = max(1, int(round(radius_m * px_per_m)))
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     min_px = max(1.0, CONTACT_MIN_AREA_M2 * px_per_m**2)
     area0 = max(1, int(masks[0].sum()))
@@ -459,6 +471,10 @@ def score_rollout(
     known = np.flatnonzero(np.isfinite(path_all).all(axis=1))
     path = path_all[known]
     moved = float(np.linalg.norm(path[-1] - path[0]))
+    if _round_trip(rollout.proposal):  # a pour lifts the can and sets it back: how far it went counts
+        finite = path[np.all(np.isfinite(path), axis=1)]
+        if len(finite):
+            moved = max(moved, float(np.linalg.norm(finite - path[0], axis=1).max()))
     for colour in scene:
         if colour == tracked_colour:
             continue
@@ -490,7 +506,8 @@ def score_rollout(
         return Score(rid, 0.1, False, f"physics: object area changes x{ratio:.2f}", "physics")
     filled = np.stack([np.interp(np.arange(n), known, path[:, k]) for k in range(3)], axis=1)
     carry = transport_frames(filled)
-    contact, judged = hand_contact_share(rollout.frames, analysis.masks, carry, px_per_m)
+    radius = HANDLED_CONTACT_RADIUS_M if "handle" in rollout.proposal.action.lower() else CONTACT_RADIUS_M
+    contact, judged = hand_contact_share(rollout.frames, analysis.masks, carry, px_per_m, radius)
     visible = visible_share(areas, filled, carry, T_wc)
     details = {"moved_m": moved, "max_step_m": float(steps.max()), "path_source": path_source,
                "flow_valid": flow.valid, "transport_frames": len(carry), "hand_contact_share": round(contact, 3),
