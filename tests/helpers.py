@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from novaplan_core.sim.video_model import FlawRates, SimVideoModel
@@ -9,6 +11,20 @@ from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal
 
 CLEAN = FlawRates.none()
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+"""Debian's Chromium, driven by playwright in the browser tests."""
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+"""Headless flags under which WebGL works here (software ANGLE) and nothing phones home."""
 
 
 def stacking_proposal(obj: str = "blue", target: str = "red") -> Proposal:

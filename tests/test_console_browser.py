@@ -14,16 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS
+
 SCREENSHOT = Path("/tmp/console.png")
 PAGE_LOAD_TIMEOUT_MS = 60_000
 """The viser client bundle and first websocket sync, milliseconds."""

@@ -14,17 +14,8 @@ import pytest
 
 from app.api import ApiServer, create_api
 from tests.fakes.console_fake import FakeConsole, RunsFixture, write_runs
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 TOKEN = "browser-test-token-0123456789"
 CONSOLE_URL = "http://127.0.0.1:18080"
 PAGE_TIMEOUT_MS = 20_000

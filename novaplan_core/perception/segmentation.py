@@ -49,6 +49,13 @@ def masks_video(frames: np.ndarray, name: str) -> np.ndarray:
     return np.stack([colour_mask(f, c) for f in frames])
 
 
+def _hsv(rgb: np.ndarray, what: str) -> np.ndarray:
+    """OpenCV HSV of an (H, W, 3) uint8 RGB image; PerceptionError naming ``what`` otherwise."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise PerceptionError(f"{what} needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+
+
 SKIN_HSV: HsvBox = ((0, 45, 60), (25, 125, 255))
 """OpenCV HSV box of (lit or shaded) skin: orange hue, saturation between the grey table (S ~ 20)
 and the coloured blocks (S >= 130). Measured on the simulated hand: 99% of its pixels fall inside,
@@ -61,9 +68,7 @@ def skin_mask(rgb: np.ndarray) -> np.ndarray:
     Args:
         rgb: (H, W, 3) uint8 RGB image.
     """
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise PerceptionError(f"skin_mask needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hsv = _hsv(rgb, "skin_mask")
     lo, hi = SKIN_HSV
     mask = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
     # A red or yellow block's anti-aliased edge against the table blends to skin-like
@@ -84,8 +89,6 @@ def saturated_mask(rgb: np.ndarray) -> np.ndarray:
     Args:
         rgb: (H, W, 3) uint8 RGB image.
     """
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise PerceptionError(f"saturated_mask needs an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hsv = _hsv(rgb, "saturated_mask")
     mask = ((hsv[..., 1] >= SATURATED_MIN_S) & (hsv[..., 2] >= SATURATED_MIN_V)).astype(np.uint8)
     return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
