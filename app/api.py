@@ -30,7 +30,7 @@ import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Security, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 import web_assets
 from app.api_runs import (
@@ -153,6 +153,13 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 }
 _bearer = HTTPBearer(auto_error=False, description="The control token printed by `novaplan console`.")
 
+
+
+def _whole_number(value: Any) -> Any:
+    """Query integers as digits only: "0.0" or "1e3" are refused (pydantic's lax mode would take them)."""
+    if isinstance(value, str) and not value.isdigit():
+        raise ValueError(f"expected a whole number of events (digits only), got {value!r}")
+    return value
 
 def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len: int = EVENT_QUEUE_LEN) -> FastAPI:
     """The HTTP API over ``app``'s operator session and the run directories under ``runs_root``.
@@ -288,8 +295,9 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
                                 rollout_id=decision.rollout_id, note=decision.note)
 
     @api.get("/api/episodes/{episode_id}/events", tags=["episodes"], responses=_ERRORS)
-    def get_events(episode_id: str, since: int = Query(0, ge=0, le=10**9, description="Skip this many events "
-                                                        "(the count already read).")) -> list[dict[str, Any]]:
+    def get_events(episode_id: str, since: Annotated[int, BeforeValidator(_whole_number), Query(
+            ge=0, le=10**9, description="Skip this many events (the count already read).")] = 0,
+    ) -> list[dict[str, Any]]:
         """The episode's event log (``events.jsonl``) as a list, from event number ``since``."""
         return read_events(index.run_dir(episode_id) / "events.jsonl")[since:]
 

@@ -99,25 +99,25 @@ class ApproveOnceThenAbort:
 
 
 @pytest.mark.slow
-def test_hand_flow_asks_the_hand_service_for_the_chosen_video(tmp_path):
+def test_hand_flow_asks_the_hand_service_for_the_chosen_video(tmp_path, monkeypatch):
     from novaplan_core.backends.novaplan_hand import NovaPlanHandFlowClient
+    from novaplan_core.planning import planner
     from novaplan_core.planning.imagination import SimImaginer
     from novaplan_core.sim.flaws import FlawRates
     from novaplan_core.sim.video_model import SimVideoModel
-    from novaplan_core.types import Proposal
     from tests.fakes.novaplan_flow_hand import HandKnobs, make_hand_app
     from tests.fakes.novaplan_services import serve
 
+    # a turn forces hand flow (> 45 degrees per frame)
+    monkeypatch.setattr(planner, "action_text",
+                        lambda o, t: f"Pick up the {o} block, give it a quarter turn and place it on the {t} block.")
     world = SimWorld(0)
     app, state = make_hand_app(HandKnobs(require_bgr_marker=False))
-    turn = Proposal(action="Pick up the blue block, give it a quarter turn and place it on the red block.",
-                    track_object="blue block", target_object="red block")
     with serve(app) as url:
         runner = EpisodeRunner(world, make_task("block_stacking", 0), ApproveOnceThenAbort(), NovaPlanConfig(),
                                runs_root=tmp_path, seed=0,
                                imaginer=SimImaginer(SimVideoModel(world, flaw_rates=FlawRates.none())),
                                hand_estimator=NovaPlanHandFlowClient(url=url, timeout_s=20.0, retries=0))
-        runner.planner.propose = lambda obs: turn  # a turn forces hand flow (> 45 degrees per frame)
         runner.run(max_steps=1)
     assert len(state.requests) == 1  # the chosen rollout's video went to the service, once
     assert state.requests[0]["camera_intrinsics"] == pytest.approx(world.scene.intrinsics.as_list())
