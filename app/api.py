@@ -30,7 +30,7 @@ import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Security, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
 
 import web_assets
 from app.api_runs import (
@@ -124,7 +124,7 @@ class DecisionBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     action: ActionName = Field(description="One of the pending request's allowed_actions.")
-    rollout_id: int | None = Field(None, ge=0, le=1_000_000, description="For 'pick': the grid ID chosen.")
+    rollout_id: StrictInt | None = Field(None, ge=0, le=1_000_000, description="For 'pick': the grid ID chosen.")
     note: str = Field("", max_length=500, description="Free text recorded in the event log.")
 
 
@@ -158,7 +158,7 @@ _bearer = HTTPBearer(auto_error=False, description="The control token printed by
 def _whole_number(value: Any) -> Any:
     """Query integers as digits only: "0.0" or "1e3" are refused (pydantic's lax mode would take them)."""
     if isinstance(value, str) and not value.isdigit():
-        raise ValueError(f"expected a whole number of events (digits only), got {value!r}")
+        raise ValueError(f"expected a whole number (digits only), got {value!r}")
     return value
 
 def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len: int = EVENT_QUEUE_LEN) -> FastAPI:
@@ -228,7 +228,8 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
                        episode_running=app.episode_running, status=app.status_text)
 
     @api.get("/api/episodes", tags=["episodes"])
-    def list_episodes(limit: int = Query(200, ge=1, le=10_000, description="Most episodes returned.")) -> EpisodeList:
+    def list_episodes(limit: Annotated[int, BeforeValidator(_whole_number), Query(
+            ge=1, le=10_000, description="Most episodes returned.")] = 200) -> EpisodeList:
         """The run directories under the runs root with their status, newest first."""
         cur = current_id()
         return EpisodeList(episodes=index.list(cur if app.episode_running else None, limit), current=cur)
