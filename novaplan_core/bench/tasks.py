@@ -43,9 +43,16 @@ def draw_step_success(tasks: dict[str, dict], path: Path, title: str) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
-    for name, entry in sorted(tasks.items()):
+    styles = [("o", "-"), ("s", "--"), ("^", "-."), ("D", ":"), ("v", "-"), ("P", "--"), ("X", "-.")]
+    longest = 1
+    for k, (name, entry) in enumerate(sorted(tasks.items())):
         ys = entry["step_success"]
-        ax.plot(range(1, len(ys) + 1), ys, marker="o", label=f"{name} ({entry['success_rate']:.0%})")
+        longest = max(longest, len(ys))
+        marker, line = styles[k % len(styles)]
+        # tasks with the same numbers would hide each other: later ones draw smaller, on top
+        ax.plot(range(1, len(ys) + 1), ys, marker=marker, linestyle=line, markersize=9 - 0.8 * (k % 6),
+                linewidth=2.2 - 0.2 * (k % 6), label=f"{name} ({entry['success_rate']:.0%} full)")
+    ax.set_xticks(range(1, longest + 1))
     ax.set_xlabel("step")
     ax.set_ylabel("trials with this step done")
     ax.set_ylim(-0.03, 1.03)
