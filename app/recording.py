@@ -538,6 +538,9 @@ def _export_step(r: _Recorder, run: Path, step: int, events: Sequence[dict], mis
     if grasp is not None:
         r.grasp(when, np.asarray(grasp["T_world_tcp"]), float(grasp.get("width_m") or 0.0))
     if traj is not None:
+        if "Ts_world_tcp" not in traj:
+            raise RecordingError(f"{sd / 'trajectory.npz'} has no Ts_world_tcp (keys: {sorted(traj)}); "
+                                 "it is not a trajectory the loop wrote")
         r.plan(when, traj["Ts_world_tcp"], traj.get("waypoints_world_tcp"))
     if exec_path.is_file() and t0 is not None:
         with np.load(exec_path) as z:

@@ -314,6 +314,16 @@ def test_run_without_recording_artifacts_exports_what_it_has(episode, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_trajectory_the_loop_did_not_write_is_refused_by_name(episode, tmp_path):
+    run = tmp_path / episode.run.name
+    shutil.copytree(episode.run, run)
+    np.savez(run / "step_001" / "trajectory.npz", times=np.zeros(3))
+    with pytest.raises(RecordingError, match="has no Ts_world_tcp"):
+        export_rrd(run, tmp_path / "bad.rrd")
+    assert not (tmp_path / "bad.rrd").exists()  # written whole or not at all
+
+
+@pytest.mark.slow
 def test_cli_export_rrd(episode, tmp_path, capsys):
     out = tmp_path / "cli.rrd"
     assert cli_main(["export-rrd", str(episode.run), str(out), "--json"]) == 0
