@@ -109,6 +109,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_console(args: argparse.Namespace) -> int:
     from app.console import ConsoleApp
+    from novaplan_core.sim.injection import parse_injections
 
     cfg = _config(args)
     proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
@@ -118,7 +119,8 @@ def cmd_console(args: argparse.Namespace) -> int:
                                 "use real backends with `novaplan run`")
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer,
-                     api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token)
+                     api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
+                     injections=parse_injections(args.inject))
     try:
         app.start()
         _progress(f"NovaPlan console on {app.url} (Ctrl-C to quit)")

@@ -565,8 +565,11 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         viser_port = int(s.getsockname()[1])
+    from novaplan_core.sim.injection import Injection, parse_injections
+
     app = ConsoleApp(host="127.0.0.1", port=viser_port, task_name="block_stacking", seed=0, cfg=_fast_config(),
-                     runs_root=tmp_path / "runs", autostart=False, realtime_factor=0.0, api_port=0)
+                     runs_root=tmp_path / "runs", autostart=False, realtime_factor=0.0, api_port=0,
+                     injections=parse_injections(["misplace@2"]))
     collector = None
     try:
         app.start()
@@ -579,6 +582,8 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
             assert r.status_code == 201, r.text
             episode_id = r.json()["episode_id"]
             assert app.runner is not None and episode_id == app.runner.episode_id
+            # the console's --inject reaches the episode (a recovery demo in the browser)
+            assert app.runner.injector is not None and app.runner.injector.at(2) == Injection("misplace", 2)
 
             deadline = time.monotonic() + ROUND_TRIP_DECISION_TIMEOUT_S
             view = None

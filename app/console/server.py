@@ -31,6 +31,7 @@ from app.console.scene_view import SceneView, add_layer_controls
 from app.console.status import ConsoleStatus, RolloutProgressView
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
+from novaplan_core.sim.injection import Injection
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, OperatorSession
 from novaplan_core.tasks import make_task, make_world
@@ -64,6 +65,8 @@ class ConsoleApp:
             (0: any free port; None: no API).
         api_token: Bearer token that controlling API requests must carry (None: a fresh
             ``secrets.token_urlsafe`` one; see ``api_token``).
+        injections: failures to inject into the simulated world (``novaplan_core.sim.injection``),
+            for recovery demos.
     """
 
     def __init__(
@@ -80,7 +83,9 @@ class ConsoleApp:
         grasp_proposer: object = None,
         api_port: int | None = None,
         api_token: str | None = None,
+        injections: tuple[Injection, ...] = (),
     ):
+        self._injections = tuple(injections)
         self._realtime_factor = realtime_factor
         self._grasp_proposer = grasp_proposer
         self._host = host
@@ -226,6 +231,7 @@ class ConsoleApp:
                 listeners=[self._on_event],
                 realtime_factor=self._realtime_factor,
                 grasp_proposer=self._grasp_proposer,
+                injections=self._injections,
             )
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()
