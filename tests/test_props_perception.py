@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from novaplan_core.errors import PerceptionError
-from novaplan_core.perception.props import pastel_mask, perceive_receptacle, receptacle_kind
+from novaplan_core.perception.props import PerceivedReceptacle, pastel_mask, perceive_receptacle, receptacle_kind
 from novaplan_core.perception.segmentation import colour_mask
 from novaplan_core.sim.props import Container, SlotBase
 from novaplan_core.sim.scene import compile_scene
@@ -61,3 +61,24 @@ def test_names_are_checked():
     with pytest.raises(PerceptionError, match="no known colour"):
         perceive_receptacle(obs, "mauve cup")
     assert perceive_receptacle(obs, "red cup") is None  # no cups in the plain scene
+
+
+def _rec(floor_seen: bool) -> PerceivedReceptacle:
+    return PerceivedReceptacle(name="blue slot", centre=np.array([0.5, 0.0, 0.02 if floor_seen else 0.0]), yaw_rad=0.0,
+                               half_extent=(0.028, 0.028), rim_z=0.05, floor_z=0.02 if floor_seen else 0.0,
+                               floor_seen=floor_seen, points=np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("floor_seen", [True, False])
+def test_a_block_counts_as_inside_only_when_seated(floor_seen):
+    from novaplan_core.perception.scene_state import PerceivedObject
+    from novaplan_core.planning.placement_rules import is_inside
+
+    def block(x: float, top: float) -> PerceivedObject:
+        return PerceivedObject(name="red block", centroid=np.array([x, 0.0, top - 0.02]), top_z=top, num_pixels=500,
+                               points=np.zeros((0, 3)))
+
+    rec = _rec(floor_seen)
+    assert is_inside(block(0.502, 0.0708), rec)  # seated: top one block height above the slot floor
+    assert not is_inside(block(0.502, 0.088), rec)  # wedged tilted: the top stands ~2 cm too high
+    assert not is_inside(block(0.540, 0.0708), rec)  # beside the opening

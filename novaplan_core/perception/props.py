@@ -49,6 +49,8 @@ class PerceivedReceptacle:
     """Half sizes of the rim's outline along its edges."""
     rim_z: float
     floor_z: float
+    floor_seen: bool
+    """Whether the opening's floor was seen (False: something fills it; ``floor_z`` is then 0)."""
     points: np.ndarray
     """(N, 3) visible points of the prop."""
 
@@ -148,4 +150,5 @@ def perceive_receptacle(obs: Observation, name: str) -> PerceivedReceptacle | No
         cx, cy = np.array([cx, cy]) + np.array([hx, hy]) @ R
         w, h = hw, hh
     return PerceivedReceptacle(name=name, centre=np.array([cx, cy, floor_z]), yaw_rad=yaw,
-                               half_extent=(float(w / 2), float(h / 2)), rim_z=rim_z, floor_z=floor_z, points=pts)
+                               half_extent=(float(w / 2), float(h / 2)), rim_z=rim_z, floor_z=floor_z,
+                               floor_seen=len(low) >= 10, points=pts)

@@ -30,6 +30,15 @@ class RolloutAnalysis:
     flow_image: np.ndarray
     """(H, W, 3) uint8 tracks over the first frame."""
 
+    def object_top_z(self, t: int, T_world_cam: np.ndarray, intrinsics) -> float | None:
+        """Height of the tracked object's top at frame t (90th percentile of its visible points), or None."""
+        pts, _ = depth_to_points(self.depth_metric[t], intrinsics, mask=self.masks[t])
+        if len(pts) < 20:
+            return None
+        pts = transform_points(T_world_cam, pts)
+        med = np.median(pts, axis=0)
+        return float(np.percentile(pts[np.linalg.norm(pts - med, axis=1) < 0.06][:, 2], 90))
+
     def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics, erode_px: int = 0) -> np.ndarray | None:
         """Mean visible surface point of the tracked object at frame t, world frame (or None).
 

@@ -679,6 +679,7 @@ class EpisodeRunner:
                                     "traceback": traceback.format_exc()},
                        message=error, error_type=type(exc).__name__)
             steps_done = self.task.steps_succeeded(self.world)
+            success = steps_done >= self.task.steps_total  # ground truth: the goal may stand all the same
         wall = time.time() - t0
         res = EpisodeResult(
             episode_id=self.episode_id, success=success, steps_completed=steps_done,

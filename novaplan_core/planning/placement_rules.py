@@ -3,9 +3,9 @@
 The goal text names the pairs: "... the red block into the red cup ..." or "... the red
 block ... into the slot of the blue base" explicitly, or
 "... into the cup of its (own / matching / same) colour" for every block colour it
-names. Whether a pair is done is read from the camera: the block's visible points
-lie within the receptacle's rim outline, below the height it would have standing on
-the rim.
+names. Whether a pair is done is read from the camera: the block's visible points lie
+within the receptacle's rim outline and its top is where a block standing on the
+opening's floor has it.
 """
 
 from __future__ import annotations
@@ -18,9 +18,13 @@ import numpy as np
 from novaplan_core.perception.props import KINDS, PerceivedReceptacle
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import HSV_RANGES
+from novaplan_core.sim.scene import BLOCK_SIZE
 
 INSIDE_MARGIN_M = 0.004
 """A block counts as inside when its centre is this far within the rim's outline, metres."""
+SEATED_TOP_TOLERANCE_M = 0.012
+"""... and its top at most this far above a block standing on the opening's floor (a block wedged
+tilted or perched on the rim stands 2-3 cm higher), metres."""
 _COLOURS = "|".join(HSV_RANGES)
 _PAIR = re.compile(rf"\b({_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({_COLOURS}) ({'|'.join(KINDS)})\b")
 _PAIR_OF = re.compile(rf"\b({_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({'|'.join(KINDS)}) of the ({_COLOURS})\b")
@@ -64,7 +68,10 @@ def is_inside(block: PerceivedObject, receptacle: PerceivedReceptacle) -> bool:
     local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
     hx, hy = receptacle.half_extent
     within = abs(local[0]) < hx - INSIDE_MARGIN_M and abs(local[1]) < hy - INSIDE_MARGIN_M
-    return bool(within and block.top_z < receptacle.rim_z + 0.6 * (block.top_z - receptacle.floor_z))
+    if receptacle.floor_seen:
+        return bool(within and block.top_z <= receptacle.floor_z + BLOCK_SIZE + SEATED_TOP_TOLERANCE_M)
+    # the block hides the floor (a tight fit): it must at least sink half its height below the rim
+    return bool(within and block.top_z <= receptacle.rim_z + 0.5 * BLOCK_SIZE)
 
 
 def placement_action(block: str, into: str) -> str:

@@ -13,6 +13,9 @@ from novaplan_core.types import Observation, Proposal
 
 VERIFY_TOLERANCE_M = 0.02
 """Observed vs imagined final object position (visible-surface centroids) within this, metres."""
+VERIFY_TOP_TOLERANCE_M = 0.015
+"""The observed object's top may stand at most this much above the imagined one, metres: a block wedged
+tilted in a slot or perched on a rim has its centroid in place but its top 2-3 cm too high."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,11 @@ def verify_step(after: Observation, proposal: Proposal, target: RolloutAnalysis,
     if got is None:
         return Verdict(False, f"the {proposal.track_object} is not visible after execution")
     err = float(np.linalg.norm(got.centroid - want))
+    top = target.object_top_z(len(target.masks) - 1, target_obs.T_world_cam, target_obs.intrinsics)
+    if err <= VERIFY_TOLERANCE_M and top is not None and got.top_z - top > VERIFY_TOP_TOLERANCE_M:
+        return Verdict(False, f"the {proposal.track_object} is {err * 100:.1f} cm from the target state but its top "
+                              f"stands {(got.top_z - top) * 100:.1f} cm higher than planned (tilted, jammed or "
+                              "resting on a rim)", err)
     if err <= VERIFY_TOLERANCE_M:
         return Verdict(True, f"the {proposal.track_object} is {err * 100:.1f} cm from the target state", err)
     return Verdict(False, f"the {proposal.track_object} is {err * 100:.1f} cm from the target state "
