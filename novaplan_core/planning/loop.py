@@ -23,6 +23,7 @@ from novaplan_core.config import NovaPlanConfig
 from novaplan_core.episode import EpisodeLog, new_episode_id
 from novaplan_core.errors import (
     CalibrationError,
+    ConfigError,
     EpisodeAborted,
     GraspError,
     IKError,
@@ -383,9 +384,9 @@ class EpisodeRunner:
                                        contact_finger=proposal.contact_finger if poke else None)
         record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
         if poke:  # non-prehensile mode: the pushing fingertip is the motion, whatever the object flow says
-            assert hand is not None
-            if not hand.valid:
-                raise TrackingError(f"push rollout {chosen.rollout_id}: hand flow rejected: {hand.rejection_reason}")
+            if hand is None or not hand.valid:
+                why = hand.rejection_reason if hand is not None else "no hand estimate"
+                raise TrackingError(f"push rollout {chosen.rollout_id}: hand flow rejected: {why}")
             record = {**record, "selected_flow": "hand", "selected_is_hand": True, "selected_is_object": False,
                       "reason": "non-prehensile recovery: the contact finger's calibrated path is the push"}
         selected = record["selected_flow"]
@@ -398,8 +399,7 @@ class EpisodeRunner:
         q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
         x_ref = self.kin.fk(q_mid)[:3, 0]
         park = self.kin.fk(HOME_QPOS)
-        if poke:
-            assert hand is not None
+        if poke and hand is not None:  # (a push without valid hand flow was refused above)
             shift = None
             c0 = analysis.object_surface_centroid(0, obs.T_world_cam, obs.intrinsics)
             c1 = analysis.object_surface_centroid(len(analysis.masks) - 1, obs.T_world_cam, obs.intrinsics)
@@ -537,7 +537,8 @@ class EpisodeRunner:
     def _hand_off(self, step: int, grounded: GroundedMotion) -> Observation:
         """Give the validated step to the external robot and wait for its observation."""
         robot = self.robot
-        assert robot is not None
+        if robot is None:
+            raise ConfigError(f"step {step}: no external robot to hand the motion to (robot_factory was None)")
         self.progress(f"step {step}: handed to the external robot ({robot.name}); waiting for its observation")
         ext = robot.execute(step, grounded.relative_ee_transforms, grounded.frame_indices)
         req = getattr(robot, "last_request", None)

@@ -291,7 +291,8 @@ class OfflinePlanner:
 
     def _pour_propose(self, obs: Observation, n: int, history: Sequence[Proposal],
                       constraint_context: ConstraintContext | None) -> ProposalSet:
-        assert self.can is not None
+        if self.can is None:
+            raise ConfigError(f"goal {self.goal!r} names no watering can to pour with")
         if any(p.track_object == self.can for p in history):
             reply = {"phase": "finishing", "dependency_analysis": "the plant was watered", "valid_objects": [],
                      "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "watered"}]}

@@ -16,6 +16,8 @@ until ``reach_end``, closes until ``grasp_end`` (contact onset), moves the objec
 
 from __future__ import annotations
 
+from typing import Any, TypeVar
+
 import mujoco
 import numpy as np
 
@@ -263,8 +265,7 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
         yaw = yaw0 + wrap(min((yt + k * np.pi / 2 for k in range(4)), key=lambda a: abs(wrap(a - yaw0))) - yaw0)
         yaw += rng.normal(0.0, np.radians(1.0))
     elif kind == "drawer":
-        unit = q.scene.props[target]
-        assert isinstance(unit, DrawerUnit)
+        unit = _prop(q, target, DrawerUnit)
         opening = float(q.data.qpos[q.scene.slide_qpos_adr[target]])
         c_loc, _ = unit.interior_local
         exposed = opening - unit.PANEL
@@ -282,11 +283,21 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
     return pose_T(np.array([xy[0], xy[1], 0.0]), R), noise
 
 
+P = TypeVar("P")
+
+def _prop(q: Any, name: str, kind: type[P]) -> P:
+    """The scene prop called ``name``, checked to be a ``kind``; ConfigError otherwise."""
+    prop = q.scene.props.get(name)
+    if not isinstance(prop, kind):
+        raise ConfigError(f"{name!r} is {type(prop).__name__ if prop is not None else 'not a prop'}; "
+                          f"this action needs a {kind.__name__}")
+    return prop
+
+
 def script_drawer(ctx: Ctx, name: str, target_opening: float) -> Motion:
     """Grasp a drawer's handle and slide the drawer to ``target_opening`` (metres) along its axis."""
     q, T = ctx.q, ctx.T
-    unit = q.scene.props[name]
-    assert isinstance(unit, DrawerUnit)
+    unit = _prop(q, name, DrawerUnit)
     adr = q.scene.slide_qpos_adr[name]
     o0 = float(q.data.qpos[adr])
     o1 = float(np.clip(target_opening, 0.0, unit.travel))
@@ -350,9 +361,8 @@ def script_drawer(ctx: Ctx, name: str, target_opening: float) -> Motion:
 def script_pour(ctx: Ctx, can: str, pot: str) -> Motion:
     """Grasp the can's handle, carry it over the pot, tilt it (60-100 deg), hold, tilt back, set it down."""
     q, rng, T = ctx.q, ctx.rng, ctx.T
-    spec = q.scene.props[can]
-    pot_spec = q.scene.props[pot]
-    assert isinstance(spec, WateringCan) and isinstance(pot_spec, PlantPot)
+    spec = _prop(q, can, WateringCan)
+    pot_spec = _prop(q, pot, PlantPot)
     if ctx.flaw == "wrong_object":
         ctx.drop_flaw()
     T0 = q.pose(can)

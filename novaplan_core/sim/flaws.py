@@ -196,8 +196,7 @@ def push_hand_out_of_frame(hand_T: np.ndarray, grips: np.ndarray, finger_grips: 
         # the lesser of the silhouette's and the joints' fractions outside: both must pass
         J = HandState(T, g, scale, finger_grips).joints_world()
         joints_out = joints_out_of_frame([J], T_world_cam, K)[0]
-        assert joints_out is not None
-        return min(joints_out, float(out_of_frame_fractions([_hand_mesh_cam(J, T_cw)], K)[0]))
+        return min(1.0 if joints_out is None else joints_out, float(out_of_frame_fractions([_hand_mesh_cam(J, T_cw)], K)[0]))
 
     out = []
     for k in range(k0, min(k0 + n, len(hand_T))):

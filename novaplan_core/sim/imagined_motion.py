@@ -317,7 +317,8 @@ def grasp_free_object(q: SceneQuery, name: str, T_obj: np.ndarray, scale: float,
     R = T_obj[:3, :3]
     if kind == "can":
         can = q.scene.props[name]
-        assert isinstance(can, WateringCan)
+        if not isinstance(can, WateringCan):
+            raise ConfigError(f"{name!r} is a {type(can).__name__}, not a WateringCan")
         bar = np.array([can.HANDLE_X, 0.0, 0.5 * sum(can.HANDLE_Z)])
         # palm outside the bar facing the body, thumb up, bar along the hand's y
         Rh = R @ np.stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], axis=1)
@@ -378,7 +379,8 @@ def poke_hand(finger: str, push_w: np.ndarray, tip_w: np.ndarray, scale: float, 
         best = pose_T(p, R)  # the steepest tilt if none clears the support
         if float(Jw[others, 2].min()) - float(radii.max()) >= floor_z + POKE_FLOOR_CLEARANCE_M:
             break
-    assert best is not None
+    if best is None:
+        raise ConfigError(f"no push tilt to try between {lo} and {hi} degrees (step {step})")
     return best, grips
 
 

@@ -144,8 +144,7 @@ def _extras(joints: np.ndarray | None, scale: float, new_obj: dict | None, k: in
     def draw(sc: mujoco.MjvScene) -> None:
         if joints is not None:
             add_hand_to_scene(sc, joints, scale)
-        if show_new and sc.ngeom < sc.maxgeom:
-            assert new_obj is not None
+        if show_new and new_obj is not None and sc.ngeom < sc.maxgeom:
             g = sc.geoms[sc.ngeom]
             mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_BOX, np.full(3, new_obj["half_size_m"]),
                                 np.asarray(new_obj["position_world"], float), np.eye(3).reshape(-1),
