@@ -17,7 +17,7 @@ from novaplan_core.errors import (
     BackendUnavailable,
     ConfigError,
 )
-from tests.fakes.openai_fake import FAIL_MESSAGE, SQUARE_PX, closed_port_url, running
+from tests.fakes.openai_fake import FAIL_MESSAGE, SQUARE_PX, closed_port_url
 
 W, H, T, FPS = 160, 128, 33, 16
 
@@ -30,17 +30,10 @@ def _request(**kw) -> VideoRequest:
     return VideoRequest(**{**base, **kw})
 
 
-@pytest.fixture(scope="module")
-def _server():
-    with running() as (fk, url):
-        fk.url = url
-        yield fk
-
-
 @pytest.fixture()
-def fake(_server):
-    _server.reset()
-    return _server
+def fake(openai_fake_server):
+    openai_fake_server.reset()
+    return openai_fake_server
 
 
 def _client(fake, **kw) -> OpenAIVideosClient:

@@ -20,7 +20,7 @@ from novaplan_core.errors import (
     BackendUnavailable,
     ConfigError,
 )
-from tests.fakes.openai_fake import Status, closed_port_url, decode_data_url, running
+from tests.fakes.openai_fake import Status, closed_port_url, decode_data_url
 
 VALID: dict[str, dict] = {
     "task_structure": {
@@ -161,17 +161,10 @@ def _images() -> list[np.ndarray]:
     return [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)]
 
 
-@pytest.fixture(scope="module")
-def _server():
-    with running() as (fk, url):
-        fk.url = url
-        yield fk
-
-
 @pytest.fixture()
-def fake(_server):
-    _server.reset()
-    return _server
+def fake(openai_fake_server):
+    openai_fake_server.reset()
+    return openai_fake_server
 
 
 def _vlm(fake, **kw) -> OpenAICompatibleVLM:

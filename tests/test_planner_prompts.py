@@ -40,7 +40,6 @@ from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.tasks.block_stacking import BlockStacking
 from novaplan_core.types import Observation, Proposal
-from tests.fakes.openai_fake import running
 from tests.helpers import stacking_proposal
 
 PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -523,18 +522,11 @@ def _obs(seed: int = 0, w: int = 64, h: int = 48) -> Observation:
                        q=np.zeros(7), gripper=0.0)
 
 
-@pytest.fixture(scope="module")
-def _server():
-    with running() as (fk, url):
-        fk.url = url
-        yield fk
-
-
 @pytest.fixture()
-def vlm_planner(_server):
-    _server.reset()
-    vlm = OpenAICompatibleVLM(base_url=_server.url, model="fake-vlm", api_key="test", timeout_s=5)
-    return _server, VLMPlanner(vlm, "Insert the peg, then lay the bar over it.", PlannerConfig())
+def vlm_planner(openai_fake_server):
+    openai_fake_server.reset()
+    vlm = OpenAICompatibleVLM(base_url=openai_fake_server.url, model="fake-vlm", api_key="test", timeout_s=5)
+    return openai_fake_server, VLMPlanner(vlm, "Insert the peg, then lay the bar over it.", PlannerConfig())
 
 
 def _user(req: dict) -> tuple[str, list[np.ndarray]]:
