@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 
 from novaplan_core.errors import PerceptionError
-from novaplan_core.perception.pointcloud import depth_to_points, transform_points
-from novaplan_core.perception.segmentation import HSV_RANGES, HsvBox, colour_mask
+from novaplan_core.perception.scene_state import mask_points_world
+from novaplan_core.perception.segmentation import HSV_RANGES, HsvBox, colour_mask, colour_of
 from novaplan_core.types import Observation
 
 PASTEL_S = (85, 128)
@@ -119,16 +119,11 @@ def perceive_receptacle(obs: Observation, name: str) -> PerceivedReceptacle | No
     kind = receptacle_kind(name)
     if kind is None:
         raise PerceptionError(f"{name!r} names no receptacle; expected one of {list(KINDS)}")
-    colour = next((w for w in name.lower().replace("_", " ").split() if w in HSV_RANGES), None)
-    if colour is None:
-        raise PerceptionError(f"{name!r} names no known colour; known: {sorted(HSV_RANGES)}")
+    colour = colour_of(name)
     mask = colour_mask(obs.rgb, colour) if kind == "slot" else pastel_mask(obs.rgb, colour)
-    if int(mask.sum()) < MIN_PROP_PIXELS:
+    pts = mask_points_world(obs, mask, MIN_PROP_PIXELS)
+    if pts is None:
         return None
-    pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, mask=mask)
-    if len(pts_cam) < MIN_PROP_PIXELS:
-        return None
-    pts = transform_points(obs.T_world_cam, pts_cam)
     med = np.median(pts, axis=0)
     pts = pts[np.linalg.norm(pts[:, :2] - med[:2], axis=1) < 0.15]
     rim_z = float(np.percentile(pts[:, 2], 95))

@@ -30,17 +30,8 @@ class RolloutAnalysis:
     flow_image: np.ndarray
     """(H, W, 3) uint8 tracks over the first frame."""
 
-    def object_top_z(self, t: int, T_world_cam: np.ndarray, intrinsics) -> float | None:
-        """Height of the tracked object's top at frame t (90th percentile of its visible points), or None."""
-        pts, _ = depth_to_points(self.depth_metric[t], intrinsics, mask=self.masks[t])
-        if len(pts) < 20:
-            return None
-        pts = transform_points(T_world_cam, pts)
-        med = np.median(pts, axis=0)
-        return float(np.percentile(pts[np.linalg.norm(pts - med, axis=1) < 0.06][:, 2], 90))
-
-    def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics, erode_px: int = 0) -> np.ndarray | None:
-        """Mean visible surface point of the tracked object at frame t, world frame (or None).
+    def object_points(self, t: int, T_world_cam: np.ndarray, intrinsics, erode_px: int = 0) -> np.ndarray | None:
+        """(N, 3) visible surface points of the tracked object at frame t, world frame, silhouette strays dropped.
 
         Args:
             erode_px: first shrink the mask by this many pixels: generated depth is smeared
@@ -55,7 +46,17 @@ class RolloutAnalysis:
             return None
         pts = transform_points(T_world_cam, pts)
         med = np.median(pts, axis=0)
-        return pts[np.linalg.norm(pts - med, axis=1) < 0.06].mean(axis=0)
+        return pts[np.linalg.norm(pts - med, axis=1) < 0.06]
+
+    def object_top_z(self, t: int, T_world_cam: np.ndarray, intrinsics) -> float | None:
+        """Height of the tracked object's top at frame t (90th percentile of its visible points), or None."""
+        pts = self.object_points(t, T_world_cam, intrinsics)
+        return None if pts is None else float(np.percentile(pts[:, 2], 90))
+
+    def object_surface_centroid(self, t: int, T_world_cam: np.ndarray, intrinsics, erode_px: int = 0) -> np.ndarray | None:
+        """Mean visible surface point of the tracked object at frame t, world frame (or None); see ``object_points``."""
+        pts = self.object_points(t, T_world_cam, intrinsics, erode_px)
+        return None if pts is None else pts.mean(axis=0)
 
 
 def analyze_rollout(rollout: Rollout, obs: Observation, cfg: NovaPlanConfig) -> RolloutAnalysis:

@@ -31,16 +31,23 @@ class PerceivedObject:
     """Mask bounding box (u_min, v_min, u_max, v_max), pixels."""
 
 
+def mask_points_world(obs: Observation, mask: np.ndarray, min_points: int) -> np.ndarray | None:
+    """(N, 3) world points of the observation's depth under ``mask``, or None with fewer than ``min_points``."""
+    if int(mask.sum()) < min_points:
+        return None
+    pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, mask=mask)
+    if len(pts_cam) < min_points:
+        return None
+    return transform_points(obs.T_world_cam, pts_cam)
+
+
 def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject | None:
     """Locate the object of the given colour, or None when it is not visible."""
     mask = colour_mask(obs.rgb, colour)
     n = int(mask.sum())
-    if n < MIN_OBJECT_PIXELS:
+    pts = mask_points_world(obs, mask, MIN_OBJECT_PIXELS)
+    if pts is None:
         return None
-    pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, mask=mask)
-    if len(pts_cam) < MIN_OBJECT_PIXELS:
-        return None
-    pts = transform_points(obs.T_world_cam, pts_cam)
     # Drop the few depth pixels that straddle the object's silhouette.
     med = np.median(pts, axis=0)
     pts = pts[np.linalg.norm(pts - med, axis=1) < 0.06]
