@@ -22,10 +22,11 @@ from novaplan_core.bench.world import CLEAN, scorer_precision
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, PerceptionError
 from novaplan_core.perception.rollout_analysis import analyze_rollout
+from novaplan_core.perception.rollout_checks import appearance_continuity, hand_contact_share
 from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.perception.segmentation import skin_mask
 from novaplan_core.planning.rule_planner import action_text
-from novaplan_core.planning.scorer import appearance_continuity, hand_contact_share, score_rollout
+from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.sim.flaws import FlawRates
 from novaplan_core.sim.hand import SKIN_RGBA
 from novaplan_core.sim.scene import BLOCK_COLORS

@@ -19,17 +19,25 @@ colour masks), its calibrated depth and the perceived live scene.
 
 from __future__ import annotations
 
-import math
 import re
 
 import cv2
 import numpy as np
 
-from novaplan_core.errors import ConfigError
 from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
+from novaplan_core.perception.rollout_checks import (
+    CONTACT_RADIUS_M,
+    HANDLED_CONTACT_RADIUS_M,
+    _check_video,
+    appearance_breaks,
+    appeared_objects,
+    hand_contact_share,
+    hand_cut_frames,
+    visible_share,
+)
 from novaplan_core.perception.scene_state import PerceivedObject
-from novaplan_core.perception.segmentation import colour_mask, colour_of, saturated_mask, skin_mask
+from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.sim.scene import BLOCK_SIZE
 from novaplan_core.sim.video_model import requested_turn_deg
 from novaplan_core.types import Observation, Proposal, Rollout, Score
@@ -50,13 +58,6 @@ DIRECTION_COS_MIN = 0.7
 RESULT_TOLERANCE_M = 0.03
 """Final-position error at which the result score reaches its floor (0.3), metres."""
 
-NEW_OBJECT_MIN_AREA_M2 = 4e-4
-"""A strongly coloured region new in the final frame at least this large (4 cm^2, ~30 pixels at
-320x240), square metres at the tracked object's depth, that no first-frame object of its hue nor the
-tracked object explains, is an object that appeared from nowhere."""
-NEW_OBJECT_HUE_TOL = 12
-"""New coloured pixels beside a first-frame region whose hue is within this (OpenCV units, 0-180) are
-that object uncovered or moved, not a new one."""
 HAND_CUT_MAX_FRAMES = 2
 """A hand entering or leaving the view is cut by the image border for at most this many consecutive
 frames (measured: one or two at 16 fps); cut for longer (a hand pushed out of view: 3-8), it left
@@ -65,8 +66,6 @@ HAND_OUT_FACTOR = 0.5
 """Result-score factor when the hand leaves the view: its flow misses those frames. The rollout stays
 usable (the object flow and the rest of the hand flow remain) but ranks below rollouts that keep the
 hand in view."""
-HAND_BORDER_PX = 2
-"""Skin within this many pixels of the image edge is cut by the border."""
 PATH_MIN_VISIBLE = 0.25
 """Without a valid flow, frames where the object shows less than this share of its frame-0 area stay
 off its path (their mask centroids are mostly silhouette, where depth is least reliable)."""
@@ -76,44 +75,10 @@ flying-pixel smear of generated depth reaches about two pixels from a silhouette
 TRANSPORT_MIN_M = 0.015
 """A frame is part of the transport when the object is this far from both its start and its end
 position, metres: it is off its support and must be held."""
-CONTACT_RADIUS_M = 0.01
-"""Skin pixels within this distance of the object's silhouette touch it, metres at the object's depth
-(a fingertip resting on a face shows right at its edge; the floating hand stays 3 cm or more away)."""
-CONTACT_MIN_AREA_M2 = 2e-4
-"""A transport frame shows contact when at least this much skin (2 cm^2, ~15 pixels at 320x240) lies
-within CONTACT_RADIUS_M of the object, square metres at the object's depth. Measured at 320x240: a
-carrying hand shows >= 6.9 cm^2 in every transport frame."""
 MIN_CONTACT_SHARE = 0.6
 """The hand must touch the carried object in at least this share of the transport frames. Measured:
 clean carries 1.0, a hand floating 6 cm above its object <= 0.31."""
-CONTACT_MIN_VISIBLE = 0.1
-"""Transport frames where less than this share of the frame-0 object area shows are skipped by the
-contact check: the hand hides the object, which says nothing about floating."""
 
-APPEARANCE_PX_PER_M = 550.0
-"""The continuity check resamples the object to at least this scale, pixels per metre (640x480 at
-0.7 m): sub-pixel alignment of the surface texture needs it on small objects."""
-APPEARANCE_SIGMA_M = 0.009
-"""High-pass width of the continuity check, metres: detail finer than this (surface texture) is
-compared, coarser shading (which changes as faces turn to the light) is not."""
-APPEARANCE_SEARCH_M = 0.012
-"""Search radius of the image shift around the mask centroids' shift, metres at the object's depth."""
-APPEARANCE_BREAK = 0.58
-"""Adjacent-frame texture correlation below this means the surface did not move by a small shift: the
-object turned faster than tracking can follow. Measured at 320x240 over 40 layouts: the worst step of
-a clean carry >= 0.68, the worst step of a 50-70 degree-per-frame twist <= 0.49."""
-APPEARANCE_MIN_VISIBLE = 0.4
-"""Continuity is judged only on frame pairs where the object shows at least this share of its frame-0
-area in both frames (a hand sliding over it changes the texture without any turn)."""
-APPEARANCE_MIN_OVERLAP = 0.3
-"""A shift is judged only if at least this share of the object's frame-t-1 pixels are the object in
-frame t under it (a hand turning with the object may cover much of it)."""
-APPEARANCE_SPLIT_SHARE = 0.2
-"""A mask whose second-largest connected part has at least this share of the largest one's pixels is
-cut by an occluder (a finger across the object): its centroid says little about the object's shift,
-so such frame pairs are not judged."""
-APPEARANCE_MIN_PX = 30
-"""Fewest object pixels (after a 1-pixel erosion) the continuity check compares."""
 TURN_SEEN_DEG = 70.0
 """A net yaw of the object flow at least this large counts as a turn, degrees: most of a quarter turn
 made slowly enough for the flow to follow (fast ones break the texture continuity instead). Measured:
@@ -127,14 +92,8 @@ VISIBILITY_FLOOR = 0.4
 covering the object's camera-facing side leaves <= 0.39."""
 
 
-def _check_scale(px_per_m: float) -> None:
-    if not (math.isfinite(px_per_m) and px_per_m > 0):
-        raise ConfigError(f"px_per_m={px_per_m!r}: the image scale must be a positive, finite number of pixels per metre")
 
 
-def _check_video(frames: np.ndarray, masks: np.ndarray) -> None:
-    if frames.ndim != 4 or frames.shape[-1] != 3 or masks.shape != frames.shape[:3]:
-        raise ConfigError(f"frames {frames.shape} and masks {masks.shape} must be (T, H, W, 3) and (T, H, W)")
 
 
 RECEPTACLE_SURFACE_HEIGHT = 0.7
@@ -184,213 +143,22 @@ def transport_frames(path: np.ndarray) -> np.ndarray:
     return np.flatnonzero(away)
 
 
-def visible_share(areas: np.ndarray, path: np.ndarray, idx: np.ndarray, T_world_cam: np.ndarray) -> float:
-    """Median, over the frames ``idx``, of the object's mask area over the area it would show unoccluded.
-
-    The unoccluded area is the frame-0 area scaled by the inverse square of the object's
-    distance along the optical axis: a lifted object nearer the camera looks bigger.
-
-    Args:
-        areas: (T,) object mask areas, pixels.
-        path: (T, 3) object positions, world frame, metres (no NaN).
-        idx: frame indices to judge.
-    """
-    if len(idx) == 0 or areas[0] <= 0:
-        return 1.0
-    T_cam_world = np.linalg.inv(T_world_cam)
-    z = path @ T_cam_world[2, :3] + T_cam_world[2, 3]
-    expected = areas[0] * (z[0] / np.maximum(z[idx], 1e-3)) ** 2
-    return float(np.median(areas[idx] / expected))
 
 
-HANDLED_CONTACT_RADIUS_M = 0.05
-"""Contact radius for objects held by a handle (a watering can): the hand grips a part of another
-colour, up to this far from the coloured body, metres."""
 
 
-def hand_contact_share(frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, px_per_m: float,
-                       radius_m: float = CONTACT_RADIUS_M) -> tuple[float, int]:
-    """Share of the frames ``idx`` in which skin pixels touch the object's silhouette, and how many were judged.
-
-    Args:
-        frames: (T, H, W, 3) uint8 RGB video.
-        masks: (T, H, W) bool object masks.
-        idx: frame indices to judge (the transport).
-        px_per_m: image scale at the object's depth, pixels per metre.
-    """
-    _check_scale(px_per_m)
-    _check_video(frames, masks)
-    r = max(1, int(round(radius_m * px_per_m)))
-    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    min_px = max(1.0, CONTACT_MIN_AREA_M2 * px_per_m**2)
-    area0 = max(1, int(masks[0].sum()))
-    judged = touching = 0
-    for t in idx:
-        if masks[t].sum() < CONTACT_MIN_VISIBLE * area0:
-            continue
-        band = cv2.dilate(masks[t].astype(np.uint8), kernel) > 0
-        judged += 1
-        touching += int((skin_mask(frames[t]) & band).sum() >= min_px)
-    return (touching / judged if judged else 1.0), judged
 
 
-def appeared_objects(first: np.ndarray, last: np.ndarray, tracked_last: np.ndarray, px_per_m: float) -> list[float]:
-    """Areas (square metres) of the coloured regions of ``last`` that no coloured region of ``first`` explains.
-
-    New coloured pixels next to a first-frame region of the same hue (or to the tracked
-    object) are that object, moved or uncovered; the rest appeared from nowhere.
-
-    Args:
-        first, last: (H, W, 3) uint8 RGB frames.
-        tracked_last: (H, W) bool mask of the tracked object in ``last``.
-        px_per_m: image scale at the tracked object's depth, pixels per metre.
-    """
-    _check_scale(px_per_m)
-    if first.shape != last.shape or tracked_last.shape != last.shape[:2]:
-        raise ConfigError(f"frames {first.shape}, {last.shape} and mask {tracked_last.shape} do not match")
-    grow = np.ones((5, 5), np.uint8)
-    sat0 = saturated_mask(first)
-    known = sat0 | tracked_last
-    fresh = saturated_mask(last) & ~skin_mask(last) & ~(cv2.dilate(known.astype(np.uint8), grow) > 0)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(fresh.astype(np.uint8), connectivity=8)
-    hue0 = cv2.cvtColor(first, cv2.COLOR_RGB2HSV)[..., 0].astype(int)
-    hue1 = cv2.cvtColor(last, cv2.COLOR_RGB2HSV)[..., 0].astype(int)
-    tracked_ring = cv2.dilate(tracked_last.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-    out = []
-    for i in range(1, n):
-        area = float(stats[i, cv2.CC_STAT_AREA]) / px_per_m**2
-        if area < NEW_OBJECT_MIN_AREA_M2:
-            continue
-        comp = labels == i
-        near = cv2.dilate(comp.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-        if (near & tracked_ring).any():
-            continue
-        h = np.median(hue1[comp])
-        old = hue0[near & sat0]
-        # OpenCV hue is an angle over [0, 180): compare on the circle.
-        if len(old) and min(abs(np.median(old) - h), 180 - abs(np.median(old) - h)) <= NEW_OBJECT_HUE_TOL:
-            continue
-        out.append(area)
-    return out
 
 
-def hand_cut_frames(frames: np.ndarray) -> int:
-    """Longest run of consecutive frames in which skin lies on the image border (the hand is cut by it).
-
-    Args:
-        frames: (T, H, W, 3) uint8 RGB video.
-    """
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ConfigError(f"frames {frames.shape} must be (T, H, W, 3)")
-    b, strip = HAND_BORDER_PX, HAND_BORDER_PX + 4  # the skin mask's opening needs room
-    run = best = 0
-    for f in frames:
-        cut = (skin_mask(f[:strip])[:b].any() or skin_mask(f[-strip:])[-b:].any()
-               or skin_mask(f[:, :strip])[:, :b].any() or skin_mask(f[:, -strip:])[:, -b:].any())
-        run = run + 1 if cut else 0
-        best = max(best, run)
-    return best
 
 
-def _high_pass(rgb: np.ndarray, zoom: float, sigma_px: float) -> np.ndarray:
-    """Log-brightness minus its blur, resampled by ``zoom``: texture, invariant to shading gain."""
-    v = np.log1p(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[..., 2].astype(np.float32))
-    if zoom != 1.0:
-        v = cv2.resize(v, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_LINEAR)
-    return v - cv2.GaussianBlur(v, (0, 0), sigma_px * zoom)
 
 
-def _split(mask: np.ndarray) -> bool:
-    """Whether an occluder cuts the mask in two: its second-largest part is a sizeable share of the largest."""
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 2:
-        return False
-    sizes = np.sort(stats[1:, cv2.CC_STAT_AREA])[::-1]
-    return bool(sizes[1] >= APPEARANCE_SPLIT_SHARE * sizes[0])
 
 
-def appearance_continuity(
-    f0: np.ndarray, f1: np.ndarray, m0: np.ndarray, m1: np.ndarray, px_per_m: float,
-) -> float | None:
-    """Best normalised correlation of the object's texture in ``f0`` against ``f1`` over small image shifts.
-
-    Near 1 when the surface moved by a small rigid motion between the frames; low when it
-    turned too fast for its texture to line up (a fast twist). Each shift compares only the
-    pixels that are the object in both frames, so a hand sliding over it does not count.
-    None when the object is too small, too near the border or too hidden to judge.
-
-    Args:
-        f0, f1: (H, W, 3) uint8 RGB frames.
-        m0, m1: (H, W) bool object masks in them.
-        px_per_m: image scale at the object's depth, pixels per metre.
-    """
-    _check_scale(px_per_m)
-    if f0.shape != f1.shape or m0.shape != f0.shape[:2] or m1.shape != m0.shape:
-        raise ConfigError(f"frames {f0.shape}, {f1.shape} and masks {m0.shape}, {m1.shape} do not match")
-    ring = np.ones((3, 3), np.uint8)
-    core0 = cv2.erode(m0.astype(np.uint8), ring)
-    core1 = cv2.erode(m1.astype(np.uint8), ring)
-    if core0.sum() < APPEARANCE_MIN_PX or core1.sum() < APPEARANCE_MIN_PX or _split(core0) or _split(core1):
-        return None
-    v0, u0 = np.nonzero(core0)
-    v1, u1 = np.nonzero(m1)
-    du, dv = float(u1.mean() - u0.mean()), float(v1.mean() - v0.mean())
-    zoom = float(np.clip(APPEARANCE_PX_PER_M / px_per_m, 1.0, 4.0))
-    sigma = APPEARANCE_SIGMA_M * px_per_m
-    search = int(math.ceil(APPEARANCE_SEARCH_M * px_per_m))
-    H, W = m0.shape
-    pad = search + int(math.ceil(3 * sigma)) + 1
-    # One window holds the object in both frames, with room for the blur and the search.
-    x0 = max(0, int(min(u0.min(), u0.min() + du)) - pad)
-    x1 = min(W, int(max(u0.max(), u0.max() + du)) + pad + 1)
-    y0 = max(0, int(min(v0.min(), v0.min() + dv)) - pad)
-    y1 = min(H, int(max(v0.max(), v0.max() + dv)) + pad + 1)
-    h0 = _high_pass(f0[y0:y1, x0:x1], zoom, sigma)
-    h1 = _high_pass(f1[y0:y1, x0:x1], zoom, sigma)
-    size = (h0.shape[1], h0.shape[0])
-    c0 = cv2.resize(core0[y0:y1, x0:x1], size, interpolation=cv2.INTER_NEAREST).astype(np.float32)
-    c1 = cv2.resize(core1[y0:y1, x0:x1], size, interpolation=cv2.INTER_NEAREST).astype(np.float32)
-    ty0, tx0 = int(round((v0.min() - y0) * zoom)), int(round((u0.min() - x0) * zoom))
-    ty1, tx1 = int(round((v0.max() + 1 - y0) * zoom)), int(round((u0.max() + 1 - x0) * zoom))
-    x, wx = h0[ty0:ty1, tx0:tx1], c0[ty0:ty1, tx0:tx1]
-    s = int(round(search * zoom))
-    sy0, sx0 = ty0 + int(round(dv * zoom)) - s, tx0 + int(round(du * zoom)) - s
-    sy1, sx1 = sy0 + x.shape[0] + 2 * s, sx0 + x.shape[1] + 2 * s
-    if sy0 < 0 or sx0 < 0 or sy1 > h1.shape[0] or sx1 > h1.shape[1]:
-        return None
-    # (shifts_y, shifts_x, th, tw) views of the search area: a weighted NCC per shift.
-    ys = np.lib.stride_tricks.sliding_window_view(h1[sy0:sy1, sx0:sx1], x.shape)
-    ws = np.lib.stride_tricks.sliding_window_view(c1[sy0:sy1, sx0:sx1], x.shape) * wx
-    n = ws.sum(axis=(2, 3))
-    sx, sy = (ws * x).sum(axis=(2, 3)), (ws * ys).sum(axis=(2, 3))
-    sxy = (ws * x * ys).sum(axis=(2, 3))
-    sxx, syy = (ws * x * x).sum(axis=(2, 3)), (ws * ys * ys).sum(axis=(2, 3))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cov = sxy - sx * sy / n
-        var = (sxx - sx * sx / n) * (syy - sy * sy / n)
-        ncc = cov / np.sqrt(var)
-    enough = (n >= APPEARANCE_MIN_OVERLAP * wx.sum()) & (n >= APPEARANCE_MIN_PX * zoom**2) & (var > 0)
-    if not enough.any():
-        return None
-    return float(ncc[enough].max())
 
 
-def appearance_breaks(
-    frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, px_per_m: float,
-) -> list[tuple[int, float]]:
-    """(frame, continuity) for each judged step t-1 -> t, t in ``idx``, whose texture continuity breaks."""
-    _check_scale(px_per_m)
-    _check_video(frames, masks)
-    area = masks.reshape(len(masks), -1).sum(axis=1)
-    need = APPEARANCE_MIN_VISIBLE * max(1, int(area[0]))
-    out = []
-    for t in idx:
-        if t < 1 or area[t - 1] < need or area[t] < need:
-            continue
-        c = appearance_continuity(frames[t - 1], frames[t], masks[t - 1], masks[t], px_per_m)
-        if c is not None and c < APPEARANCE_BREAK:
-            out.append((int(t), round(c, 3)))
-    return out
 
 
 def _flow_yaw_deg(Ts_motion: np.ndarray, T_world_cam: np.ndarray) -> float:
