@@ -63,7 +63,8 @@ MIN_TOKEN_LEN = 16
 """Shortest control token accepted, characters."""
 VIEW_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 """Methods that only read; every other request to /api/ needs the token."""
-ActionName = Literal["approve", "pick", "regenerate", "abort", "execute", "reject"]
+ActionName = Literal["approve", "pick", "rescore", "more", "regenerate", "abort", "execute", "reject", "edit",
+                     "force_object", "force_hand", "confirm", "override_success", "override_failure"]
 
 if set(get_args(ActionName)) != {a for actions in DECISION_ACTIONS.values() for a in actions}:
     raise RuntimeError(f"app.api.ActionName {get_args(ActionName)} is out of date with DECISION_ACTIONS")
@@ -124,8 +125,13 @@ class DecisionBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     action: ActionName = Field(description="One of the pending request's allowed_actions.")
-    rollout_id: StrictInt | None = Field(None, ge=0, le=1_000_000, description="For 'pick': the grid ID chosen.")
+    rollout_id: StrictInt | None = Field(None, ge=0, le=1_000_000,
+                                         description="For 'pick' / 'rescore' of a rollout: the grid ID.")
     note: str = Field("", max_length=500, description="Free text recorded in the event log.")
+    data: dict[str, Any] = Field(default_factory=dict, description=(
+        "The override's details per decision kind: review_proposal edit {proposals: [{action, track_object, "
+        "target_object?}], mode?: greedy|strategic}; choose_rollout more {count}; choose_grasp pick "
+        "{grasp_index}; review_recovery edit {mode?, contact_px?: [u, v], prompt?, finger?}."))
 
 
 class DecisionAccepted(BaseModel):
@@ -281,13 +287,16 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
         pending = app.session.pending
         if pending is None:
             raise HTTPException(409, "no decision is pending")
-        decision = Decision(body.action, body.rollout_id, note=f"api: {body.note}" if body.note else "api")
+        decision = Decision(body.action, body.rollout_id, note=f"api: {body.note}" if body.note else "api",
+                            data=body.data)
         try:
             app.session.submit(decision)
         except ConfigError as exc:
             if app.session.pending is None:
                 raise HTTPException(409, "no decision is pending") from exc
-            field = "rollout_id" if body.action == "pick" and body.action in DECISION_ACTIONS[pending.kind] else "action"
+            allowed = body.action in DECISION_ACTIONS[pending.kind]
+            field = ("rollout_id" if allowed and pending.kind == "choose_rollout" and body.action in ("pick", "rescore")
+                     else "data" if allowed else "action")
             # Shaped like FastAPI's own validation errors, so a client reads one 422 format.
             raise HTTPException(422, [{"loc": ["body", field], "type": "decision_not_allowed",
                                        "msg": f"{exc} (pending: {pending.kind}, step {pending.step})",

@@ -34,7 +34,8 @@ MAX_JSON_DEPTH = 6
 
 
 class DecisionView(BaseModel):
-    kind: Literal["choose_rollout", "approve_motion"]
+    kind: Literal["review_proposal", "choose_rollout", "choose_flow", "choose_grasp", "approve_motion",
+                  "confirm_verification", "review_recovery"]
     step: int = Field(description="1-based step index.")
     summary: str
     payload: dict[str, Any] = Field(description="Scores, candidate IDs, safety report, ...")

@@ -9,18 +9,37 @@ the UI-free object that the console and the HTTP API resolve from their threads.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from novaplan_core.errors import ConfigError
 
-DecisionKind = Literal["choose_rollout", "approve_motion"]
+DecisionKind = Literal["review_proposal", "choose_rollout", "choose_flow", "choose_grasp", "approve_motion",
+                       "confirm_verification", "review_recovery"]
 DECISION_ACTIONS: dict[str, tuple[str, ...]] = {
-    "choose_rollout": ("approve", "pick", "regenerate", "abort"),
+    "review_proposal": ("approve", "edit", "abort"),
+    "choose_rollout": ("approve", "pick", "rescore", "more", "regenerate", "abort"),
+    "choose_flow": ("approve", "force_object", "force_hand", "abort"),
+    "choose_grasp": ("approve", "pick", "abort"),
     "approve_motion": ("execute", "reject", "abort"),
+    "confirm_verification": ("confirm", "override_success", "override_failure", "abort"),
+    "review_recovery": ("approve", "edit", "abort"),
 }
-"""Allowed ``Decision.action`` values per request kind."""
+"""Allowed ``Decision.action`` values per request kind, in the loop's order within a step:
+
+* ``review_proposal``: the next action(s). ``edit`` carries ``data["proposals"]`` (a list of
+  ``{action, track_object, target_object?}``) and optionally ``data["mode"]`` (``greedy`` or
+  ``strategic``); the first proposal is executed (greedy) or all seed the beam search (strategic).
+* ``choose_rollout``: ``pick`` a grid ID, ``rescore`` one (``rollout_id``; scored again, then asked
+  again), ``more`` (``data["count"]`` more candidates added to the grid), ``regenerate`` (a new batch).
+* ``choose_flow``: the object/hand switch; ``force_object`` / ``force_hand`` override it.
+* ``choose_grasp``: ``pick`` carries ``data["grasp_index"]``, a candidate that passed the filters.
+* ``approve_motion``: ``reject`` goes back to the rollout choice with that rollout set aside.
+* ``confirm_verification``: the critic's verdict; the overrides set the step's outcome.
+* ``review_recovery``: ``edit`` may carry ``data["mode"]`` (``grasp`` | ``non_prehensile``),
+  ``data["contact_px"]`` ([u, v], the red star), ``data["prompt"]`` (prompt P) and ``data["finger"]``.
+"""
 
 
 @dataclass(frozen=True)
@@ -33,6 +52,8 @@ class Decision:
     """For ``pick``: the grid ID chosen. (``reject`` of a motion goes back to the rollout choice.)"""
     note: str = ""
     """Free text recorded in the event log (who decided, why)."""
+    data: Mapping[str, Any] = field(default_factory=dict)
+    """The override's details, per kind (see ``DECISION_ACTIONS``); JSON-friendly."""
 
 
 @dataclass(frozen=True)
@@ -48,16 +69,22 @@ class DecisionRequest:
     """What the AutoSupervisor answers."""
     payload: dict = field(default_factory=dict)
     """JSON-friendly details: scores, safety report, ..."""
+    check: Callable[[Decision], None] | None = field(default=None, compare=False, repr=False)
+    """Validates an override's ``data`` against what only the loop knows (raises ConfigError)."""
 
     def validate(self, decision: Decision) -> Decision:
         """Return ``decision`` if it is allowed here, else raise ConfigError naming the choices."""
         allowed = DECISION_ACTIONS[self.kind]
         if decision.action not in allowed:
             raise ConfigError(f"decision {decision.action!r} is not valid for {self.kind}; allowed: {allowed}")
-        if decision.action == "pick":
+        if not isinstance(decision.data, Mapping):
+            raise ConfigError(f"decision data must be a mapping, got {type(decision.data).__name__}")
+        if self.kind == "choose_rollout" and decision.action in ("pick", "rescore"):
             ids = self.payload.get("rollout_ids", [])
             if decision.rollout_id not in ids:
                 raise ConfigError(f"rollout_id={decision.rollout_id!r} is not a candidate; candidates: {ids}")
+        if self.check is not None and decision.action not in ("approve", "abort", "execute", "confirm"):
+            self.check(decision)
         return decision
 
 

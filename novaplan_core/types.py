@@ -63,12 +63,18 @@ class Proposal:
     """The exact video prompt (the recovery's prompt P); None lets the imaginer word it."""
     goal_frame: np.ndarray | None = field(default=None, repr=False, compare=False)
     """(H, W, 3) uint8 target frame for first-last-frame generation (recovery), or None."""
+    contact_px: tuple[float, float] | None = None
+    """(u, v) pixel of the red contact star in the first frame, non-prehensile only."""
+    first_frame: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """(H, W, 3) uint8 conditioning image when it is not the plain observation (the observation with the
+    red contact star drawn on it, non-prehensile), or None."""
 
     def record(self) -> dict:
         """JSON-safe fields for logs (the goal frame is saved as an image, not inlined)."""
         return {"action": self.action, "track_object": self.track_object, "reasoning": self.reasoning,
                 "target_object": self.target_object, "mode": self.mode, "contact_finger": self.contact_finger,
-                "video_prompt": self.video_prompt, "has_goal_frame": self.goal_frame is not None}
+                "video_prompt": self.video_prompt, "has_goal_frame": self.goal_frame is not None,
+                "contact_px": list(self.contact_px) if self.contact_px is not None else None}
 
 
 @dataclass(frozen=True)

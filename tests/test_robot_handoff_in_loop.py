@@ -93,8 +93,8 @@ class ApproveOnceThenAbort:
         from novaplan_core.supervisor import Decision
 
         self.kinds.append(request.kind)
-        if len(self.kinds) == 1:
-            return request.default
+        if request.kind != "choose_rollout" or self.kinds.count("choose_rollout") == 1:
+            return request.default  # the proposal, the first rollout choice, the flow and the grasp
         return Decision("abort", note="test: one grounding is enough")
 
 

@@ -469,6 +469,8 @@ class AbortAtFirstDecision:
     def decide(self, request):
         from novaplan_core.supervisor import Decision
 
+        if request.kind == "review_proposal":
+            return request.default
         self.seen.append(request)
         return Decision("abort", note="test")
 

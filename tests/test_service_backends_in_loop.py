@@ -25,6 +25,8 @@ class FirstChoiceThenAbort:
         self.seen: list[DecisionRequest] = []
 
     def decide(self, request: DecisionRequest) -> Decision:
+        if request.kind == "review_proposal":
+            return request.default
         self.seen.append(request)
         return Decision("abort", note="test")
 

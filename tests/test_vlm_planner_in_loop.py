@@ -38,7 +38,7 @@ class ChooseThenAbort:
 
     def decide(self, request):
         self.requests.append(request)
-        if request.kind == "choose_rollout":
+        if request.kind in ("review_proposal", "choose_rollout"):
             return request.default
         return Decision("abort", note="test: the ranking is what is under test")
 
@@ -57,7 +57,7 @@ def test_the_vlm_proposes_and_ranks_and_the_loop_follows(tmp_path):
     assert len(requests) >= 3  # structure, proposals, one ranking over the grid
     rank_images = requests[2]["_images"]
     assert len(rank_images) == 1 and rank_images[0].shape[0] > 300  # the grid image went to the VLM
-    choose = sup.requests[0]
+    choose = next(r for r in sup.requests if r.kind == "choose_rollout")
     assert choose.kind == "choose_rollout" and choose.default.rollout_id == 3
     events = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
     proposal = next(e for e in events if e["kind"] == "proposal")

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from novaplan_core.config import NovaPlanConfig
-from novaplan_core.errors import GraspError, IKError
+from novaplan_core.errors import ConfigError, GraspError, IKError
 from novaplan_core.grasping.grasp_set import GraspSet
 from novaplan_core.grasping.proposer import AntipodalGraspProposer
 from novaplan_core.grasping.selection import GraspSelection, select_grasp
@@ -36,7 +36,9 @@ class GraspChoice:
     candidates: GraspSet | None
     selection: GraspSelection | None
     method: str
-    """"hand_guided", "proposer" or "top_down_fallback"."""
+    """"hand_guided", "proposer", "top_down_fallback" or "operator"."""
+    index: int | None = None
+    """Index of the chosen candidate in ``candidates`` (None for the top-down fallback)."""
 
 
 def scene_points_without(obs: Observation, obj: PerceivedObject, stride: int = 2) -> np.ndarray:
@@ -95,6 +97,7 @@ def choose_grasp(
         return GraspChoice(
             grasp=Grasp(T_world_tcp=T, width_m=g.width_m, confidence=float(sel.scores[idx])),
             candidates=cands, selection=sel, method="hand_guided" if contact_points is not None else "proposer",
+            index=int(idx),
         )
     if contact_points is None:
         # Nothing the proposer offered is reachable: a plain top-down grasp on the cloud
@@ -105,3 +108,23 @@ def choose_grasp(
         f"none of the top {REACH_TRIES} of {len(cands)} grasp candidates is reachable "
         f"(filters: {sel.counts})"
     )
+
+
+def operator_grasp(choice: GraspChoice, index: int, x_ref: np.ndarray | None = None) -> GraspChoice:
+    """``choice`` with candidate ``index`` as the grasp (the operator picked it; the motion's checks still apply).
+
+    Raises:
+        ConfigError: no candidates, the index is out of range, or a filter removed that candidate.
+    """
+    cands, sel = choice.candidates, choice.selection
+    if cands is None or sel is None:
+        raise ConfigError("this grasp has no candidate set to pick from")
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or not 0 <= int(index) < len(cands):
+        raise ConfigError(f"grasp_index={index!r} is not a candidate; allowed: 0..{len(cands) - 1}")
+    removed = sel.removed_by[int(index)]
+    if removed is not None:
+        raise ConfigError(f"grasp {index} was removed by the {removed} filter; pick one that passed the filters")
+    g = cands.grasp(int(index))
+    T = _wrist_friendly(g.T_world_tcp, x_ref)
+    return GraspChoice(grasp=Grasp(T_world_tcp=T, width_m=g.width_m, confidence=float(sel.scores[int(index)])),
+                       candidates=cands, selection=sel, method="operator", index=int(index))

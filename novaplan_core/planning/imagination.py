@@ -192,7 +192,8 @@ class ServiceImaginer:
     def imagine(self, obs, state, proposal, seed, *, num_frames, fps, rollout_id, progress=None) -> Rollout:
         K = obs.intrinsics
         request = VideoRequest(
-            first_frame=obs.rgb, prompt=proposal.video_prompt or video_prompt(proposal), num_videos=1, seed=seed,
+            first_frame=proposal.first_frame if proposal.first_frame is not None else obs.rgb,
+            prompt=proposal.video_prompt or video_prompt(proposal), num_videos=1, seed=seed,
             num_frames=num_frames, fps=fps, width=K.width, height=K.height, last_frame=proposal.goal_frame,
         )
         def video_progress(stage: str, fraction: float) -> None:

@@ -7,6 +7,7 @@ anywhere ends the episode with its log intact and an ``error`` event.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import traceback
@@ -29,6 +30,7 @@ from novaplan_core.errors import (
     IKError,
     NovaPlanError,
     PerceptionError,
+    PlanningError,
     TrackingError,
     UnsafeTrajectory,
 )
@@ -39,7 +41,8 @@ from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
 from novaplan_core.perception.segmentation import colour_of
-from novaplan_core.planning.grasp_choice import choose_grasp
+from novaplan_core.planning import decisions
+from novaplan_core.planning.grasp_choice import GraspChoice, choose_grasp, operator_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
 from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
 from novaplan_core.planning.images import grid_image
@@ -49,6 +52,7 @@ from novaplan_core.planning.planner import OfflinePlanner, Planner, RankCandidat
 from novaplan_core.planning.poke_grounding import ground_poke
 from novaplan_core.planning.rollout_pool import generate_rollouts, resolve_max_workers
 from novaplan_core.planning.scorer import score_rollout
+from novaplan_core.planning.strategic import plan_strategic
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.recording_artifacts import write_grounding, write_observation
@@ -66,6 +70,11 @@ from novaplan_core.tasks.base import Task
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 Listener = Callable[["EpisodeEvent"], None]
+VIEWER_TICK_S = 1.0 / 60.0
+"""Simulated time between listener ticks while a paced (watched) step executes, s: a viewer redraws at
+up to 60 Hz."""
+HEADLESS_TICK_S = 0.05
+"""The same when nobody watches (``realtime_factor`` 0): enough for the task's watch hook (>= 10 Hz)."""
 MAX_REGENERATIONS = 6
 """Fresh candidate batches per step before the episode gives up."""
 
@@ -82,6 +91,15 @@ def scene_body(name: str) -> str:
 
 _BODY_KINDS = (("drawer", "drawer"), ("can", "can"), ("u", "u"), ("bar", "bar"), ("arch", "arch"))
 """Name word -> body kind of the simulated cell (``sim.props`` names bodies ``<kind>_<colour>``)."""
+
+
+def _check_more(decision: Decision) -> None:
+    """``more`` carries ``data["count"]``: 1..MAX_MORE_ROLLOUTS new candidates (default L)."""
+    if decision.action != "more" or "count" not in decision.data:
+        return
+    n = decision.data["count"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= decisions.MAX_MORE_ROLLOUTS:
+        raise ConfigError(f"count={n!r} must be an int in 1..{decisions.MAX_MORE_ROLLOUTS}")
 
 
 def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None) -> PerceivedObject | None:
@@ -208,6 +226,10 @@ class EpisodeRunner:
         self._external_obs: Observation | None = None
         self.injector = Injector(world, tuple(injections), seed=seed) if injections else None
         self.timings: list[StepTiming] = []
+        self._plan: list[Proposal] = []
+        """Strategic mode: the best plan's actions not yet executed (the first is the current step's)."""
+        self._planned = False
+        """The current step executes an action of a strategic plan (8 fresh rollouts, not L)."""
         self._stage_s: dict[str, float] = {"generate_s": 0.0, "score_s": 0.0}
 
     # -- plumbing -----------------------------------------------------------------------------
@@ -250,14 +272,65 @@ class EpisodeRunner:
                     self.stop_event.wait(ahead)
         return tick
 
+    def _known_object(self, name: str) -> bool:
+        return scene_body(name) in self.world.scene.object_kinds
+
+    def _review_proposal(self, step: int, obs: Observation, structure: Any, pset: Any,
+                         history: Sequence[Proposal], remaining: int) -> Proposal:
+        """The operator approves or edits the next action; strategic mode searches a full plan first."""
+        mode = structure.mode if structure.mode in decisions.PLAN_MODES else "greedy"
+        if self._plan:  # a strategic plan is being executed: its next action, unless the operator changes it
+            mode = "strategic"
+        objects = sorted(self.world.scene.object_kinds)
+        while True:
+            if mode == "strategic" and not self._plan:
+                self._plan = self._search(step, obs, max(structure.planning_horizon, remaining, 1))
+            proposals = list(self._plan) if mode == "strategic" else list(pset.proposals)
+            d = self._decide(decisions.proposal_request(step, proposals, mode, objects, self._known_object,
+                                                        notes=list(pset.notes)))
+            new, new_mode = decisions.edited_proposals(d, proposals, mode, self._known_object)
+            if d.action == "edit" and new_mode == "strategic" and mode != "strategic" and "proposals" not in d.data:
+                mode = new_mode  # search, then ask again with the plan
+                continue
+            if new_mode == "strategic":
+                self._plan = list(new)
+            else:
+                self._plan = []
+            self._planned = new_mode == "strategic"
+            return new[0]
+
+    def _search(self, step: int, obs: Observation, horizon: int) -> list[Proposal]:
+        """Algorithm 1 from the live observation; the best plan's actions (logged with the whole tree)."""
+        pc = self.cfg.planner
+        total = horizon * pc.num_candidates * pc.actions_per_beam * pc.rollouts_per_proposal
+        self.progress(f"step {step}: strategic search over {horizon} steps (up to {total} rollouts)")
+        t0 = time.perf_counter()
+        result, ranker = plan_strategic(
+            self.planner, self.imaginer, self.cfg, obs, self.world.model, self.world.copy_data(), horizon,
+            seed=self.seed * 100_000 + step * 1_000 + 500,
+            on_rollout=lambda n: self._emit("search_progress", step, None, done=n, total=total))
+        tree = result.tree_json()
+        record = {"horizon": horizon, "plan": [p.record() for p in result.plan], "score": result.score,
+                  "finished": result.finished, "rank_calls": result.rank_calls, "depth_reached": result.depth_reached,
+                  "wall_s": time.perf_counter() - t0}
+        self.log.write_json(self.log.step_dir(step) / "beam_tree.json", {**record, "tree": tree})
+        if ranker.last_grid is not None:
+            self.log.write_image(step, "beam_grid.png", ranker.last_grid)
+        self._emit("beam_tree", step, record, tree=tree, plan=result.plan)
+        if not result.plan:
+            raise PlanningError(f"step {step}: the strategic search found no plan ({len(tree)} nodes)")
+        return list(result.plan)
+
     def _check_stop(self) -> None:
         if self.stop_event.is_set():
             raise EpisodeAborted("E-STOP")
 
     # -- stages -------------------------------------------------------------------------------
-    def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int) -> _Candidates:
-        """Generate the L candidates (``rollout_pool``: several at once if allowed), scoring each as it arrives."""
-        L = self.cfg.planner.rollouts_per_proposal
+    def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int, count: int | None = None,
+                 first_id: int = 0) -> _Candidates:
+        """Generate ``count`` (default L) candidates (``rollout_pool``: several at once if allowed), scoring
+        each as it arrives; their grid IDs start at ``first_id``."""
+        L = count or (self.cfg.planner.execution_rollouts if self._planned else self.cfg.planner.rollouts_per_proposal)
         self._check_stop()
         state = self.world.copy_data()
         blocks = perceive_blocks(obs)
@@ -269,6 +342,8 @@ class EpisodeRunner:
 
         def score(i: int, r: Rollout) -> None:  # runs on this thread, in finishing order
             nonlocal score_s
+            if first_id:
+                r = dataclasses.replace(r, rollout_id=first_id + i)
             self._emit("rollout_generated", step, None, index=i, total=L)
             t = time.perf_counter()
             err = None
@@ -287,14 +362,16 @@ class EpisodeRunner:
         )
         self._stage_s["generate_s"] += batch.generate_s  # wall time with at least one rollout generating
         self._stage_s["score_s"] += score_s
-        return _Candidates(list(batch.rollouts), analyses, [s for s in scores if s is not None])
+        rollouts = [dataclasses.replace(r, rollout_id=first_id + i) for i, r in enumerate(batch.rollouts)]
+        return _Candidates(rollouts, analyses, [s for s in scores if s is not None])
 
-    def _publish_candidates(self, step: int, obs: Observation, cands: _Candidates, proposal: Proposal) -> np.ndarray:
+    def _publish_candidates(self, step: int, obs: Observation, cands: _Candidates, proposal: Proposal,
+                            rank: bool = True) -> np.ndarray:
         flows = [a.flow_image if a is not None else r.frames[0] for r, a in zip(cands.rollouts, cands.analyses)]
         ids = [r.rollout_id for r in cands.rollouts]
         grid = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids)
         geometric = None
-        if getattr(self.planner, "name", "offline") != "offline":  # the VLM ranks from the grid image
+        if rank and getattr(self.planner, "name", "offline") != "offline":  # the VLM ranks from the grid image
             geometric = [s.__dict__ for s in cands.scores]
             cands.scores = self.planner.rank(grid, [
                 RankCandidate(r.rollout_id, proposal, r, a, obs) for r, a in zip(cands.rollouts, cands.analyses)])
@@ -335,10 +412,23 @@ class EpisodeRunner:
                     "scores": [{"rollout_id": s.rollout_id, "score": s.score, "success": s.success,
                                 "reason": s.reason} for s in cands.scores],
                     "rejected_ids": [r.rollout_id for r in cands.rollouts if r.seed in rejected],
-                    "action": proposal.action,
+                    "action": proposal.action, "max_more": decisions.MAX_MORE_ROLLOUTS,
                 },
+                check=_check_more,
             )
             decision = self._decide(req)
+            if decision.action == "rescore":
+                k = next(i for i, r in enumerate(cands.rollouts) if r.rollout_id == decision.rollout_id)
+                self._rescore(step, obs, cands, k, proposal)
+                continue
+            if decision.action == "more":
+                n = int(decision.data.get("count", L))
+                extra = self._imagine(step, obs, proposal, first_seed + 50_000 + len(cands.rollouts), count=n,
+                                      first_id=len(cands.rollouts))
+                cands = _Candidates(cands.rollouts + extra.rollouts, cands.analyses + extra.analyses,
+                                    cands.scores + extra.scores)
+                self._publish_candidates(step, obs, cands, proposal)
+                continue
             if decision.action == "regenerate":
                 first_seed += L
                 cands = None
@@ -372,17 +462,24 @@ class EpisodeRunner:
         poke = proposal.mode == "non_prehensile"
         if poke and not (simulated_hand or self.hand_backend is not None):
             raise TrackingError("a push is grounded through hand flow, and no hand estimator is available")
-        if poke or ((evaluation["should_switch_to_hand"] or not evaluation["valid"]) and (
-                simulated_hand or self.hand_backend is not None)):
-            if self.hand_backend is not None:
-                track = hand_track_from_frames(self.hand_backend.estimate(live.frames, obs.intrinsics), len(live.frames))
-            else:
-                est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=chosen.seed)
-                track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
-            hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand,
-                                       mode="non_prehensile" if poke else "grasp",
-                                       contact_finger=proposal.contact_finger if poke else None)
+        hand_possible = simulated_hand or self.hand_backend is not None
+        if poke or ((evaluation["should_switch_to_hand"] or not evaluation["valid"]) and hand_possible):
+            track, hand = self._hand_flow(live, obs, analysis, proposal, chosen.seed)
         record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
+        if not poke:  # the operator may override the switch (a push is hand flow by definition)
+            d = self._decide(decisions.flow_request(step, chosen.rollout_id, record, hand_possible=hand_possible))
+            if d.action == "force_hand":
+                if hand is None:
+                    track, hand = self._hand_flow(live, obs, analysis, proposal, chosen.seed)
+                if not hand.valid:
+                    raise TrackingError(f"rollout {chosen.rollout_id}: hand flow was forced but is rejected: "
+                                        f"{hand.rejection_reason}")
+                record = {**record, "hand_flow": hand.record(), "selected_flow": "hand", "selected_is_hand": True,
+                          "selected_is_object": False, "forced_by_operator": True,
+                          "reason": f"operator forced hand flow ({d.note or 'no note'})"}
+            elif d.action == "force_object":
+                record = {**record, "selected_flow": "object", "selected_is_hand": False, "selected_is_object": True,
+                          "forced_by_operator": True, "reason": f"operator forced object flow ({d.note or 'no note'})"}
         if poke:  # non-prehensile mode: the pushing fingertip is the motion, whatever the object flow says
             if hand is None or not hand.valid:
                 why = hand.rejection_reason if hand is not None else "no hand estimate"
@@ -414,18 +511,18 @@ class EpisodeRunner:
                        flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp, hand_flow=hand,
                        hand_track=track, analysis=analysis)
             return analysis, grounded
-        if selected == "hand" and hand is not None:
-            contact = contact_points_world(hand, obs.T_world_cam, motion_onset(analysis, hand))
-            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
-                                  seed=chosen.seed, proposer=self.grasp_proposer)
-            grounded = ground_hand_flow(analysis, hand, obs, target, self.cfg, choice.grasp, record,
+        use = hand if selected == "hand" else None
+        contact = contact_points_world(use, obs.T_world_cam, motion_onset(analysis, use)) if use is not None else None
+        choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
+                              seed=chosen.seed, proposer=self.grasp_proposer)
+        choice = self._review_grasp(step, choice, x_ref, contact)
+        if use is not None:
+            grounded = ground_hand_flow(analysis, use, obs, target, self.cfg, choice.grasp, record,
                                         T_world_park=park, support=support)
         else:
-            choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, seed=chosen.seed,
-                                  proposer=self.grasp_proposer)
             grounded = ground_object_flow(analysis, obs, target, self.cfg, choice.grasp, T_world_park=park,
                                           support=support, switch_record=record)
-        self.log.event("grasp", step, method=choice.method, T_world_tcp=choice.grasp.T_world_tcp,
+        self.log.event("grasp", step, method=choice.method, index=choice.index, T_world_tcp=choice.grasp.T_world_tcp,
                        width_m=choice.grasp.width_m, score=choice.grasp.confidence,
                        filters=choice.selection.counts if choice.selection is not None else None)
         write_grounding(self.log.step_dir(step), analysis, choice, hand, track)
@@ -442,6 +539,52 @@ class EpisodeRunner:
             hand_flow=hand, hand_track=track, grasp_choice=choice, analysis=analysis,
         )
         return analysis, grounded
+
+    def _hand_flow(self, live: Rollout, obs: Observation, analysis: RolloutAnalysis, proposal: Proposal,
+                   seed: int) -> tuple[HandTrack, HandFlowResult]:
+        """Hand estimate of the live rollout (service or simulated estimator), calibrated (dual anchor)."""
+        poke = proposal.mode == "non_prehensile"
+        if self.hand_backend is not None:
+            track = hand_track_from_frames(self.hand_backend.estimate(live.frames, obs.intrinsics), len(live.frames))
+        else:
+            est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=seed)
+            track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
+        hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand,
+                                   mode="non_prehensile" if poke else "grasp",
+                                   contact_finger=proposal.contact_finger if poke else None)
+        return track, hand
+
+    def _review_grasp(self, step: int, choice: GraspChoice, x_ref: np.ndarray,
+                      contact: np.ndarray | None) -> GraspChoice:
+        """Show the candidates (coloured by score, filtered ones marked) and let the operator pick one."""
+        self._emit("grasps_proposed", step, None, grasp_choice=choice, contact_points=contact)
+
+        def check(d: Decision) -> None:
+            operator_grasp(choice, decisions.picked_grasp_index(d), x_ref)
+
+        d = self._decide(decisions.grasp_request(step, choice, check))
+        if d.action == "pick":
+            return operator_grasp(choice, decisions.picked_grasp_index(d), x_ref)
+        return choice
+
+    def _rescore(self, step: int, obs: Observation, cands: _Candidates, k: int, proposal: Proposal) -> None:
+        """Score candidate ``k`` again (tracking and the rubric, or the VLM on the grid) and publish the grid."""
+        r = cands.rollouts[k]
+        err = None
+        try:
+            cands.analyses[k] = analyze_rollout(r, obs, self.cfg)
+        except NovaPlanError as exc:
+            err = str(exc)
+        if getattr(self.planner, "name", "offline") != "offline":
+            a = cands.analyses[k]
+            tile = grid_image([a.flow_image if a is not None else r.frames[0]], [r.frames[-1]], [r.rollout_id])
+            new = self.planner.rank(tile, [RankCandidate(0, proposal, r, a, obs, error=err)])[0]
+        else:
+            new = score_rollout(r, cands.analyses[k], obs, perceive_blocks(obs), error=err)
+        old = cands.scores[k]
+        cands.scores[k] = dataclasses.replace(new, rollout_id=r.rollout_id)
+        self.log.event("rescored", step, rollout_id=r.rollout_id, before=old.__dict__, after=cands.scores[k].__dict__)
+        self._publish_candidates(step, obs, cands, proposal, rank=False)
 
     def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
         traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
@@ -491,6 +634,8 @@ class EpisodeRunner:
         """After a failed step: the planner picks grasp (a normal step again) or a push toward the target frame."""
         failed_proposal, target = failed
         plan = self.planner.recovery_mode(obs, target, failed_proposal)
+        self._emit("recovery_proposed", step, None, plan=plan, annotated=plan.annotated, target=target.frame)
+        plan = decisions.edited_recovery(self._decide(decisions.recovery_request(step, attempt, plan, obs)), plan, obs)
         rec_dir = self.log.step_dir(step) / "recovery" / f"attempt_{attempt:03d}"
         rec_dir.mkdir(parents=True, exist_ok=True)
         record = {"attempt": attempt, "mode": plan.mode, "action": plan.action, "summary": plan.discrepancy_summary,
@@ -507,14 +652,16 @@ class EpisodeRunner:
         return Proposal(
             action=plan.action, track_object=failed_proposal.track_object, target_object=failed_proposal.target_object,
             reasoning=f"recovery attempt {attempt}: {plan.discrepancy_summary}", mode="non_prehensile",
-            contact_finger=plan.finger, video_prompt=plan.video_prompt, goal_frame=target.frame)
+            contact_finger=plan.finger, video_prompt=plan.video_prompt, goal_frame=target.frame,
+            contact_px=plan.contact_px, first_frame=plan.annotated)
 
     def _execute(self, step: int, proposal: Proposal, traj: JointTrajectory) -> Any:
         """Run the validated trajectory on the simulated FR3, with any failure injected at this step."""
         pace = self._pacer(step)
         inj = self.injector
+        every = VIEWER_TICK_S if self.realtime_factor > 0 else HEADLESS_TICK_S
         if inj is None or inj.at(step) is None:
-            return self.controller.execute(traj, stop_event=self.stop_event, on_tick=pace)
+            return self.controller.execute(traj, stop_event=self.stop_event, on_tick=pace, tick_every_s=every)
         body = scene_body(proposal.track_object)
         support = scene_body(proposal.target_object) if proposal.target_object else None
         inj.begin_step(step, body)
@@ -526,7 +673,7 @@ class EpisodeRunner:
             pace(t_sim)
 
         try:
-            result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=tick)
+            result = self.controller.execute(traj, stop_event=self.stop_event, on_tick=tick, tick_every_s=every)
         finally:
             inj.end_step()
         after = inj.after_step(step, body, support)
@@ -588,9 +735,13 @@ class EpisodeRunner:
                                             remaining_horizon=remaining)
                 constraint = pset.constraint
                 proposal = pset.proposals[0]
+                if last_failed:  # a failed step invalidates the rest of a strategic plan
+                    self._plan, self._planned = [], False
                 if last_failed and failed is not None and not pset.finished:
                     attempts += 1
                     proposal = self._recovery(step, obs, failed, attempts, proposal)
+                elif not pset.finished:
+                    proposal = self._review_proposal(step, obs, structure, pset, history, remaining)
                 self.log.event("proposal", step, **proposal.record(), planner=getattr(self.planner, "name", "?"),
                                constraint=constraint.to_text(), notes=list(pset.notes))
                 if pset.finished:
@@ -651,9 +802,15 @@ class EpisodeRunner:
                 self.log.write_image(step, "after.png", after.rgb)
                 target = StepTarget(frame=chosen.frames[-1], analysis=analysis)
                 verdict: Verdict = self.planner.verify(obs, after, target, proposal)
+                self._emit("verification", step, None, start=obs.rgb, current=after.rgb, target=target.frame,
+                           success=verdict.success, reason=verdict.reason)
+                verdict = decisions.verified(verdict, self._decide(
+                    decisions.verification_request(step, verdict, proposal.action)))
                 if verdict.success:
                     history.append(proposal)
                     failed, attempts = None, 0
+                    if self._planned and self._plan:
+                        self._plan.pop(0)
                 else:
                     step_proposal = proposal if proposal.mode != "non_prehensile" else failed[0] if failed else proposal
                     failed = (step_proposal, target)
