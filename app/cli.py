@@ -155,6 +155,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.repeats < 5 or args.groups < 1:
             raise NovaPlanError(f"--repeats={args.repeats} (>= 5) and --groups={args.groups} (>= 1) are required")
         result = run_world_benchmark(repeats=args.repeats, groups=args.groups, seed=args.seed, progress=_progress)
+    elif args.suite == "console":
+        from app.bench_console import ConsoleBenchConfig, run_console_benchmark
+
+        result = run_console_benchmark(ConsoleBenchConfig(seed=args.seed), progress=_progress)
     else:  # argparse restricts the choices
         raise NovaPlanError(f"unknown benchmark suite {args.suite!r}")
     if args.json:
@@ -238,11 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "printed once)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world", "tasks"],
+    bench.add_argument("suite", choices=["core", "world", "tasks", "console"],
                        help="core: the grounding stages on one rendered rollout; world: simulated video "
                             "generation speed and the scorer's precision at 1; tasks: the simulated task "
                             "suite run autonomously (success per task and per step, recoveries, time per step) "
-                            "with a PNG of per-step success")
+                            "with a PNG of per-step success; console: the operator console's scene update, "
+                            "update rate during execution, click-to-acknowledgement in headless Chromium and "
+                            "update rate with 10 viewers")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")

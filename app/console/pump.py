@@ -27,7 +27,7 @@ class UiPump:
         max_redraw_hz: Upper bound on redraws per second.
     """
 
-    def __init__(self, handle: Callable[[Any], None], redraw: Callable[[], None], max_redraw_hz: float = 30.0):
+    def __init__(self, handle: Callable[[Any], None], redraw: Callable[[], None], max_redraw_hz: float = 60.0):
         if max_redraw_hz <= 0:
             raise ValueError(f"max_redraw_hz={max_redraw_hz} must be > 0")
         self._handle = handle
@@ -64,8 +64,13 @@ class UiPump:
 
     def _loop(self) -> None:
         while not self._stop.is_set():
+            # wait only for what is left of the redraw period when a redraw is due, so redraws keep
+            # their rate instead of costing a full period plus the redraw time each
+            wait = self._period
+            if self._dirty.is_set():
+                wait = max(0.0, self._period - (time.monotonic() - self._last_redraw))
             try:
-                item = self._queue.get(timeout=self._period)
+                item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
             except queue.Empty:
                 item = None
             else:
