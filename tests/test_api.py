@@ -143,7 +143,7 @@ def test_pending_decision_is_shown_with_its_data(client: TestClient, console: Fa
     assert r.status_code == 200
     view = r.json()
     assert view["kind"] == "choose_rollout" and view["step"] == 2
-    assert view["allowed_actions"] == ["approve", "pick", "regenerate", "abort"]
+    assert view["allowed_actions"] == ["approve", "pick", "rescore", "more", "regenerate", "abort"]
     assert view["payload"]["rollout_ids"] == [0, 1, 2, 3]
     assert view["default_action"] == "approve" and view["default_rollout_id"] == 1
     console.session.submit(Decision("abort"))
@@ -585,18 +585,30 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
             # the console's --inject reaches the episode (a recovery demo in the browser)
             assert app.runner.injector is not None and app.runner.injector.at(2) == Injection("misplace", 2)
 
-            deadline = time.monotonic() + ROUND_TRIP_DECISION_TIMEOUT_S
-            view = None
-            while time.monotonic() < deadline:
-                r = http.get("/api/decision")
-                if r.status_code == 200:
-                    view = r.json()
-                    break
-                if not app.episode_running:
-                    pytest.fail(f"the episode ended before a decision was pending; status: {app.status_text}")
-                time.sleep(0.5)
-            assert view is not None, f"no decision pending after {ROUND_TRIP_DECISION_TIMEOUT_S} s"
-            assert view["kind"] == "choose_rollout" and view["step"] == 1
+            def pending(kind: str) -> dict:
+                deadline = time.monotonic() + ROUND_TRIP_DECISION_TIMEOUT_S
+                while time.monotonic() < deadline:
+                    r = http.get("/api/decision")
+                    if r.status_code == 200 and r.json()["kind"] == kind:
+                        return r.json()
+                    if not app.episode_running:
+                        pytest.fail(f"the episode ended before {kind} was pending; status: {app.status_text}")
+                    time.sleep(0.5)
+                pytest.fail(f"no {kind} decision pending after {ROUND_TRIP_DECISION_TIMEOUT_S} s")
+
+            proposal = pending("review_proposal")
+            first = proposal["payload"]["proposals"][0]
+            edited = "Pick up the blue block and set it down on top of the red block."
+            bad = http.post("/api/decision", headers={"Authorization": f"Bearer {app.api_token}"}, json={
+                "action": "edit", "data": {"proposals": [{"action": edited, "track_object": "purple block"}]}})
+            assert bad.status_code == 422 and "'purple block' is not an object" in bad.text
+            r = http.post("/api/decision", headers={"Authorization": f"Bearer {app.api_token}"}, json={
+                "action": "edit", "note": "reworded", "data": {"proposals": [{
+                    "action": edited, "track_object": first["track_object"],
+                    "target_object": first["target_object"]}]}})
+            assert r.status_code == 200, r.text
+            view = pending("choose_rollout")
+            assert view["step"] == 1 and view["payload"]["action"] == edited  # the edit reached the core
             ids = view["payload"]["rollout_ids"]
             assert len(ids) == 2
             pick = next((i for i in ids if i != view["default_rollout_id"]), ids[0])
@@ -610,7 +622,11 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
                 time.sleep(0.2)
             made = _decision_made(events_path)
             assert made, "no decision_made event in events.jsonl"
-            assert (made[0]["action"], made[0]["rollout_id"], made[0]["note"]) == ("pick", pick, "api: round trip")
+            while len(_decision_made(events_path)) < 2 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            made = _decision_made(events_path)
+            assert (made[0]["kind_"], made[0]["action"], made[0]["note"]) == ("review_proposal", "edit", "api: reworded")
+            assert (made[1]["action"], made[1]["rollout_id"], made[1]["note"]) == ("pick", pick, "api: round trip")
 
             assert http.post("/api/estop", headers={"Authorization": f"Bearer {app.api_token}"}).status_code == 200
             deadline = time.monotonic() + 60.0
