@@ -121,9 +121,16 @@ def cmd_console(args: argparse.Namespace) -> int:
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer,
                      api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
                      injections=parse_injections(args.inject))
+    stream = None
     try:
+        if args.rerun is not None:
+            from app.console_rerun import ConsoleRerunStream
+
+            stream = ConsoleRerunStream(app, args.rerun)
         app.start()
         _progress(f"NovaPlan console on {app.url} (Ctrl-C to quit)")
+        if stream is not None:
+            _progress(f"streaming the episode to rerun: {args.rerun}")
         if app.api_url is not None:
             _progress(f"HTTP API and episode browser on {app.api_url} (docs: {app.api_url}/docs); "
                       f"control token: {app.api_token}")
@@ -133,6 +140,8 @@ def cmd_console(args: argparse.Namespace) -> int:
         _progress("stopping")
     finally:
         app.stop()
+        if stream is not None:
+            stream.close()
     return 0
 
 
@@ -240,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     con.add_argument("--token", default=None,
                      help="bearer token for controlling API requests (>= 16 characters; default: generated and "
                           "printed once)")
+    con.add_argument("--rerun", default=None, metavar="SINK",
+                     help="also stream the episode live to rerun: 'spawn' (start a viewer), a viewer URL "
+                          "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
     bench.add_argument("suite", choices=["core", "world", "tasks", "console"],

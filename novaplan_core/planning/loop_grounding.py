@@ -1,0 +1,227 @@
+"""Loop stage: ground the chosen rollout (flow switch, hand flow, grasp) and plan a validated motion."""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+
+from novaplan_core.backends.media import encode_mp4
+from novaplan_core.errors import (
+    PerceptionError,
+    TrackingError,
+)
+from novaplan_core.perception.can import perceive_track_object
+from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
+from novaplan_core.perception.hand_frames import hand_track_from_frames
+from novaplan_core.perception.pointcloud import depth_to_points, transform_points
+from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
+from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
+from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
+from novaplan_core.perception.segmentation import colour_of
+from novaplan_core.planning import decisions
+from novaplan_core.planning.grasp_choice import GraspChoice, choose_grasp, operator_grasp
+from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
+from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
+from novaplan_core.planning.loop_base import LoopBase, scene_body
+from novaplan_core.planning.outputs import write_execution_step
+from novaplan_core.planning.poke_grounding import ground_poke
+from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
+from novaplan_core.recording_artifacts import write_grounding
+from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
+from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
+from novaplan_core.sim.fr3 import HOME_QPOS
+from novaplan_core.supervisor import Decision
+from novaplan_core.types import Observation, Proposal, Rollout
+
+
+def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None) -> PerceivedObject | None:
+    """What the carried object is set on: the named block, or a container's / slot's floor."""
+    if not target:
+        return None
+    if receptacle_kind(target) is None:
+        return blocks.get(colour_of(target))
+    rec = perceive_receptacle(obs, target)
+    if rec is None:
+        raise PerceptionError(f"the {target} is not visible in the live observation")
+    floor = rec.points[rec.points[:, 2] < rec.floor_z + 0.005]
+    return PerceivedObject(name=target, centroid=rec.centre, top_z=rec.floor_z, num_pixels=len(rec.points),
+                           points=floor if len(floor) else rec.points)
+
+
+
+class GroundingStage(LoopBase):
+    """``_ground`` / ``_hand_flow`` / ``_review_grasp`` / ``_plan_motion`` / ``_write_selected`` of ``EpisodeRunner``."""
+
+    def _ground(self, step: int, obs: Observation, proposal: Proposal, chosen: Rollout) -> tuple[RolloutAnalysis, GroundedMotion]:
+        """Re-ground: imagine the chosen rollout again from the live observation, then ground it."""
+        t0 = time.perf_counter()
+        live = self.imaginer.imagine(
+            obs, self.world.copy_data(), proposal, chosen.seed, num_frames=self.cfg.planner.num_frames,
+            fps=self.cfg.planner.fps, rollout_id=chosen.rollout_id,
+        )
+        self._stage_s["regenerate_s"] = time.perf_counter() - t0
+        analysis = analyze_rollout(live, obs, self.cfg)
+        self._write_selected(step, live, analysis)
+        blocks = perceive_blocks(obs)
+        target = perceive_track_object(obs, proposal.track_object, blocks)
+        if target is None:
+            raise PerceptionError(f"the {proposal.track_object} is not visible in the live observation")
+        support = _support(obs, blocks, proposal.target_object)
+        theta = self.cfg.switch.theta_max_deg
+        evaluation = object_flow_evaluation(analysis.flow, theta)
+        hand: HandFlowResult | None = None
+        track: HandTrack | None = None
+        simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
+        poke = proposal.mode == "non_prehensile"
+        if poke and not (simulated_hand or self.hand_backend is not None):
+            raise TrackingError("a push is grounded through hand flow, and no hand estimator is available")
+        hand_possible = simulated_hand or self.hand_backend is not None
+        if poke or ((evaluation["should_switch_to_hand"] or not evaluation["valid"]) and hand_possible):
+            track, hand = self._hand_flow(live, obs, analysis, proposal, chosen.seed)
+        record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
+        if not poke:  # the operator may override the switch (a push is hand flow by definition)
+            d = self._decide(decisions.flow_request(step, chosen.rollout_id, record, hand_possible=hand_possible))
+            if d.action == "force_hand":
+                if hand is None:
+                    track, hand = self._hand_flow(live, obs, analysis, proposal, chosen.seed)
+                if not hand.valid:
+                    raise TrackingError(f"rollout {chosen.rollout_id}: hand flow was forced but is rejected: "
+                                        f"{hand.rejection_reason}")
+                record = {**record, "hand_flow": hand.record(), "selected_flow": "hand", "selected_is_hand": True,
+                          "selected_is_object": False, "forced_by_operator": True,
+                          "reason": f"operator forced hand flow ({d.note or 'no note'})"}
+            elif d.action == "force_object":
+                record = {**record, "selected_flow": "object", "selected_is_hand": False, "selected_is_object": True,
+                          "forced_by_operator": True, "reason": f"operator forced object flow ({d.note or 'no note'})"}
+        if poke:  # non-prehensile mode: the pushing fingertip is the motion, whatever the object flow says
+            if hand is None or not hand.valid:
+                why = hand.rejection_reason if hand is not None else "no hand estimate"
+                raise TrackingError(f"push rollout {chosen.rollout_id}: hand flow rejected: {why}")
+            record = {**record, "selected_flow": "hand", "selected_is_hand": True, "selected_is_object": False,
+                      "reason": "non-prehensile recovery: the contact finger's calibrated path is the push"}
+        selected = record["selected_flow"]
+        self.log.event("flow_switch", step, rollout_id=chosen.rollout_id, **record)
+        if selected == "none":
+            raise TrackingError(f"no usable flow for rollout {chosen.rollout_id}: {record['reason']}"
+                                + (f"; hand flow: {hand.rejection_reason}" if hand is not None else ""))
+        # Prefer the grasp yaw that leaves the wrist (joint 7) mid-range, away from its limits.
+        q_mid = obs.q.copy()
+        q_mid[6] = 0.5 * (self.kin.lower[6] + self.kin.upper[6])
+        x_ref = self.kin.fk(q_mid)[:3, 0]
+        park = self.kin.fk(HOME_QPOS)
+        if poke and hand is not None:  # (a push without valid hand flow was refused above)
+            shift = None
+            c0 = analysis.object_surface_centroid(0, obs.T_world_cam, obs.intrinsics)
+            c1 = analysis.object_surface_centroid(len(analysis.masks) - 1, obs.T_world_cam, obs.intrinsics)
+            if analysis.flow.valid and c0 is not None and c1 is not None:
+                shift = c1 - c0
+            grounded = ground_poke(hand, obs, target, self.cfg, record, T_world_park=park, x_ref=x_ref,
+                                   object_shift=shift)
+            self.log.write_image(step, "flow.png", analysis.flow_image)
+            self._emit("grounded", step,
+                       {"flow_source": "hand", "mode": "non_prehensile", "flow_switch": record,
+                        "hand_flow": hand.record(), "depth_calibration": analysis.calibration.__dict__},
+                       flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp, hand_flow=hand,
+                       hand_track=track, analysis=analysis)
+            return analysis, grounded
+        use = hand if selected == "hand" else None
+        contact = contact_points_world(use, obs.T_world_cam, motion_onset(analysis, use)) if use is not None else None
+        choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
+                              seed=chosen.seed, proposer=self.grasp_proposer)
+        choice = self._review_grasp(step, choice, x_ref, contact)
+        if use is not None:
+            grounded = ground_hand_flow(analysis, use, obs, target, self.cfg, choice.grasp, record,
+                                        T_world_park=park, support=support)
+        else:
+            grounded = ground_object_flow(analysis, obs, target, self.cfg, choice.grasp, T_world_park=park,
+                                          support=support, switch_record=record)
+        self.log.event("grasp", step, method=choice.method, index=choice.index, T_world_tcp=choice.grasp.T_world_tcp,
+                       width_m=choice.grasp.width_m, score=choice.grasp.confidence,
+                       filters=choice.selection.counts if choice.selection is not None else None)
+        write_grounding(self.log.step_dir(step), analysis, choice, hand, track)
+        self.log.write_image(step, "flow.png", analysis.flow_image)
+        pts, uv = depth_to_points(obs.depth, obs.intrinsics, stride=3)
+        self._emit(
+            "grounded", step,
+            {"flow_source": grounded.flow_source, "flow_switch": grounded.switch_record,
+             "hand_flow": hand.record() if hand is not None else None,
+             "depth_calibration": analysis.calibration.__dict__, "object_motion": analysis.flow.record(),
+             "grasp_T_world_tcp": grounded.grasp.T_world_tcp},
+            flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp,
+            points_world=transform_points(obs.T_world_cam, pts), colors=obs.rgb[uv[:, 1], uv[:, 0]],
+            hand_flow=hand, hand_track=track, grasp_choice=choice, analysis=analysis,
+        )
+        return analysis, grounded
+
+    def _hand_flow(self, live: Rollout, obs: Observation, analysis: RolloutAnalysis, proposal: Proposal,
+                   seed: int) -> tuple[HandTrack, HandFlowResult]:
+        """Hand estimate of the live rollout (service or simulated estimator), calibrated (dual anchor)."""
+        poke = proposal.mode == "non_prehensile"
+        if self.hand_backend is not None:
+            track = hand_track_from_frames(self.hand_backend.estimate(live.frames, obs.intrinsics), len(live.frames))
+        else:
+            est = self.hand_estimator.estimate(live, obs.T_world_cam, seed=seed)
+            track = HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid)
+        hand = calibrate_hand_flow(track, analysis.masks, analysis.depth_metric, obs.intrinsics, self.cfg.hand,
+                                   mode="non_prehensile" if poke else "grasp",
+                                   contact_finger=proposal.contact_finger if poke else None)
+        return track, hand
+
+    def _review_grasp(self, step: int, choice: GraspChoice, x_ref: np.ndarray,
+                      contact: np.ndarray | None) -> GraspChoice:
+        """Show the candidates (coloured by score, filtered ones marked) and let the operator pick one."""
+        self._emit("grasps_proposed", step, None, grasp_choice=choice, contact_points=contact)
+
+        def check(d: Decision) -> None:
+            operator_grasp(choice, decisions.picked_grasp_index(d), x_ref)
+
+        d = self._decide(decisions.grasp_request(step, choice, check))
+        if d.action == "pick":
+            return operator_grasp(choice, decisions.picked_grasp_index(d), x_ref)
+        return choice
+
+    def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
+        traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
+        ignore = [scene_body(proposal.track_object)]
+        if proposal.target_object:
+            ignore.append(scene_body(proposal.target_object))
+        base = self.world.copy_data()
+        # The safety layer knows the cell (as a real one has a model of it): the held block
+        # is checked at its pose relative to the grasp.
+        body = ignore[0]
+        carried = None
+        if proposal.mode != "non_prehensile" and body in self.world.scene.free_qpos_adr:
+            adr = self.world.scene.free_qpos_adr[body]
+            T_world_obj = np.eye(4)
+            T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
+            T_world_obj[:3, :3] = rot.reshape(3, 3)
+            carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
+                                    support=ignore[1] if len(ignore) > 1 else None)
+        # An articulated object (a drawer) is not carried: its joint guides it and the gripper may touch it.
+        report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
+                                  base_data=base, carried=carried)
+        sd = self.log.step_dir(step)
+        np.savez(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
+                 Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
+        write_execution_step(sd / "execution_step", grounded, obs.T_world_cam)
+        self._emit("trajectory_planned", step,
+                   {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
+                   traj=traj, safety=report)
+        return traj, report
+
+    def _write_selected(self, step: int, rollout: Rollout, analysis: RolloutAnalysis) -> None:
+        """NovaPlan's ``step_NNN/selected_rollout/``: the executed rollout's video, end frame and depth."""
+        out = self.log.step_dir(step) / "selected_rollout"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"rgb_video_{rollout.fps}fps.mp4").write_bytes(encode_mp4(rollout.frames, fps=rollout.fps))
+        self.log.write_image(step, "selected_rollout/end_frame_rgb.png", rollout.frames[-1])
+        np.save(out / "end_frame_depth_m.npy", analysis.depth_metric[-1].astype(np.float32))
+        self.log.write_json(out / "rollout.json", {
+            "rollout_id": rollout.rollout_id, "seed": rollout.seed, "backend": rollout.backend, "fps": rollout.fps,
+            "num_frames": int(len(rollout.frames)), "proposal": rollout.proposal.record(),
+            "depth_calibration": analysis.calibration.__dict__})
+
