@@ -1,5 +1,6 @@
 """Every decision point's override: validated, and it changes what the loop executes (ground truth in metres)."""
 
+import dataclasses
 import json
 
 import mujoco
@@ -202,3 +203,29 @@ def test_moved_star_moves_the_contact_of_the_generated_push(tmp_path):
         lateral.append(abs(float((np.array(m["contact_point_world"]) - hit) @ side)))
     # every clean push goes along the line through the operator's star (lateral offset within 3 mm)
     assert np.median(lateral) < 0.003, lateral
+
+
+@pytest.mark.slow
+def test_bounded_recovery_pauses_for_the_operator_who_may_grant_one_more(tmp_path):
+    """max 1 attempt per step: the 2nd attempt asks first (headless it would abort); granted, the episode goes on."""
+    asked = []
+
+    def recovery(req):
+        if req.payload["exhausted"]:
+            asked.append(req.payload["attempt"])
+            return Decision("approve", note="test: one more")
+        return None
+
+    sup = Scripted(confirm_verification=lambda req: Decision("override_failure", note="test: say it failed"),
+                   review_recovery=recovery)
+    base = NovaPlanConfig()
+    cfg = dataclasses.replace(base, planner=dataclasses.replace(base.planner, max_recovery_attempts=1,
+                                                                rollouts_per_proposal=2))
+    runner = EpisodeRunner(SimWorld(0), make_task("block_stacking", 0), sup, cfg, runs_root=tmp_path, seed=0)
+    res = runner.run()
+    # every step was declared failed: attempt 1 ran unasked, attempt 2 waited for the operator's grant;
+    # the re-planned steps built the tower all the same (ground truth), so no attempt 3 was needed
+    assert asked == [2], (res.error, res.executed_steps)
+    assert res.executed_steps == 3 and res.error is None and res.success
+    req = next(r for r, _ in sup.seen if r.kind == "review_recovery" and r.payload["exhausted"])
+    assert req.default.action == "abort" and "1 recovery attempts used" in req.summary

@@ -227,13 +227,22 @@ def edited_recovery(decision: Decision, plan: RecoveryPlan, obs: Observation) ->
     )
 
 
-def recovery_request(step: int, attempt: int, plan: RecoveryPlan, obs: Observation) -> DecisionRequest:
-    """Approve the recovery the planner chose, or edit it (move the star, change the prompt or mode)."""
+def recovery_request(step: int, attempt: int, plan: RecoveryPlan, obs: Observation,
+                     max_attempts: int | None = None) -> DecisionRequest:
+    """Approve the recovery the planner chose, or edit it (move the star, change the prompt or mode).
+
+    Past ``max_attempts`` the default is to abort: headless, the episode ends; in the console it
+    pauses here until the operator grants another attempt (approve / edit) or stops it.
+    """
+    exhausted = max_attempts is not None and attempt > max_attempts
     return DecisionRequest(
         kind="review_recovery", step=step,
-        summary=f"step {step}: recovery attempt {attempt}: {plan.mode} ({plan.why_this_mode})",
-        default=Decision("approve", note="auto: the planner's recovery"),
-        payload={"attempt": attempt, "mode": plan.mode, "modes": list(RECOVERY_MODES), "action": plan.action,
+        summary=(f"step {step}: {max_attempts} recovery attempts used; approve to try attempt {attempt} "
+                 f"({plan.mode}), or abort" if exhausted else
+                 f"step {step}: recovery attempt {attempt}: {plan.mode} ({plan.why_this_mode})"),
+        default=Decision("abort", note=f"auto: {max_attempts} recovery attempts used, the episode stops")
+        if exhausted else Decision("approve", note="auto: the planner's recovery"),
+        payload={"attempt": attempt, "exhausted": exhausted, "max_attempts": max_attempts, "mode": plan.mode, "modes": list(RECOVERY_MODES), "action": plan.action,
                  "summary": plan.discrepancy_summary, "why": plan.why_this_mode, "object": plan.object_name,
                  "contact_px": list(plan.contact_px) if plan.contact_px is not None else None,
                  "finger": plan.finger, "fingers": list(CONTACT_FINGERS), "prompt": plan.video_prompt,

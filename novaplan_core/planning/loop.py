@@ -114,6 +114,8 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         """Strategic mode: the best plan's actions not yet executed (the first is the current step's)."""
         self._planned = False
         """The current step executes an action of a strategic plan (8 fresh rollouts, not L)."""
+        self._granted = 0
+        """Recovery attempts the operator granted beyond ``max_recovery_attempts`` (each extends the step budget)."""
         self._stage_s: dict[str, float] = {"generate_s": 0.0, "score_s": 0.0}
 
     def _known_object(self, name: str) -> bool:
@@ -171,7 +173,11 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         failed_proposal, target = failed
         plan = self.planner.recovery_mode(obs, target, failed_proposal)
         self._emit("recovery_proposed", step, None, plan=plan, annotated=plan.annotated, target=target.frame)
-        plan = decisions.edited_recovery(self._decide(decisions.recovery_request(step, attempt, plan, obs)), plan, obs)
+        limit = self.cfg.planner.max_recovery_attempts
+        answer = self._decide(decisions.recovery_request(step, attempt, plan, obs, limit))
+        if attempt > limit:  # the operator granted one more attempt beyond the bound
+            self._granted += 1
+        plan = decisions.edited_recovery(answer, plan, obs)
         rec_dir = self.log.step_dir(step) / "recovery" / f"attempt_{attempt:03d}"
         rec_dir.mkdir(parents=True, exist_ok=True)
         record = {"attempt": attempt, "mode": plan.mode, "action": plan.action, "summary": plan.discrepancy_summary,
@@ -245,8 +251,11 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                        seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
         steps_done, recoveries, error, success = 0, 0, None, False
         recovered, executed = 0, 0
-        budget = self.task.steps_total + self.cfg.planner.max_recovery_attempts
+        # each step may fail and be recovered max_recovery_attempts times; one more attempt after that
+        # pauses for the operator (``_recovery``), who may grant it
+        budget = self.task.steps_total * (1 + self.cfg.planner.max_recovery_attempts) + 1
         max_steps = budget if max_steps is None else min(max_steps, budget)
+        self._granted = 0
         step = 0
         try:
             last_failed = False
@@ -254,7 +263,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             constraint = None
             failed: tuple[Proposal, StepTarget] | None = None
             attempts = 0
-            while step < max_steps:
+            while step < max_steps + self._granted:
                 step += 1
                 self._check_stop()
                 obs = self._external_obs if self._external_obs is not None else self.world.observe()
