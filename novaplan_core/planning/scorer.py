@@ -39,7 +39,7 @@ from novaplan_core.perception.rollout_checks import (
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.sim.scene import BLOCK_SIZE
-from novaplan_core.sim.video_model import requested_turn_deg
+from novaplan_core.sim.video_model import asks_alignment, requested_turn_deg
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 MIN_OBJECT_MOTION_M = 0.02
@@ -311,7 +311,7 @@ def score_rollout(
     yaw = _flow_yaw_deg(flow.Ts_motion, T_wc) if flow.valid else 0.0
     turned = bool(breaks) or abs(yaw) >= TURN_SEEN_DEG
     details.update(requested_turn_deg=asked, texture_breaks=breaks, flow_yaw_deg=round(yaw, 1))
-    if turned and not asked:
+    if turned and not asked and not asks_alignment(rollout.proposal.action):
         where = f"texture breaks at frame {breaks[0][0]}" if breaks else f"flow turns {yaw:.0f} deg"
         return Score(rid, 0.2, False, f"result: the object turns although no turn was asked ({where})", "result", details)
     if asked and not turned:

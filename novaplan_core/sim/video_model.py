@@ -72,6 +72,7 @@ from novaplan_core.sim.imagined_motion import (
 from novaplan_core.sim.props import PROP_COLORS
 from novaplan_core.sim.render import RGBDCamera
 from novaplan_core.sim.scene import BLOCK_COLORS, BLOCK_SIZE, default_intrinsics
+from novaplan_core.sim.star_reader import find_star, pixel_surface_point, scaled_intrinsics
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal, Rollout
 
@@ -79,6 +80,7 @@ _COLOR_RE = re.compile(r"\b(" + "|".join(BLOCK_COLORS) + r")\b", re.IGNORECASE)
 
 
 _TURN_RE = re.compile(r"\b(half|quarter)?[ -]?turn|\brotat(e|ing)\b|\btwist", re.IGNORECASE)
+_ALIGN_RE = re.compile(r"\b(square|align(?:ed)?|line (?:it )?up)\b(?:\s+it)?\s+(?:to|with)\b", re.IGNORECASE)
 
 NEW_OBJECT_COLORS: dict[str, tuple[float, float, float]] = {
     "magenta": (0.85, 0.10, 0.60),
@@ -99,8 +101,17 @@ OBJECT_RADIUS_M = 0.05
 """Lever arm that turns a rotation difference into metres when ranking changed objects."""
 
 
+def asks_alignment(action: str) -> bool:
+    """Whether the action turns the object only to line it up with something ("turn it square to the slot",
+    "align it with the socket"): a turn of whatever size the alignment needs, not a set angle."""
+    return _ALIGN_RE.search(action) is not None
+
+
 def requested_turn_deg(action: str) -> float:
-    """Yaw the action asks for: a half turn is 180 degrees, any other turn or rotation 90."""
+    """Yaw the action asks for: a half turn is 180 degrees, any other turn or rotation 90; an alignment
+    (``asks_alignment``) asks for no set angle, 0."""
+    if asks_alignment(action):
+        return 0.0
     m = _TURN_RE.search(action)
     if m is None:
         return 0.0
@@ -386,8 +397,19 @@ class SimVideoModel:
                 and tilt_deg(T0[:3, :3]) < 5.0 and tilt_deg(T_goal[:3, :3]) < 5.0:
             u = delta[:2] / np.linalg.norm(delta[:2])
             return script_poke(ctx, name, u, float(np.linalg.norm(delta[:2])), contact_finger(proposal.action),
-                               T_goal=T_goal), name
+                               T_goal=T_goal, through_xy=self._star_point(ctx, proposal)), name
         return script_carry(ctx, name, T_goal, noise_m=FLF_NOISE_M, goal_is_rest=False), name
+
+    def _star_point(self, ctx: Ctx, proposal: Proposal) -> np.ndarray | None:
+        """World point of the red contact star on the conditioning image (``sim.star_reader``), or None."""
+        image = proposal.first_frame
+        uv = find_star(image) if image is not None else None
+        if uv is None:
+            return None
+        scene = self.world.scene
+        h, w = image.shape[:2]
+        return pixel_surface_point(self.world.model, ctx.q.data, uv, scaled_intrinsics(scene.intrinsics, w, h),
+                                   scene.T_world_cam)
 
     # ------------------------------------------------------------ the original block pick-and-place
 
@@ -709,4 +731,5 @@ class SimVideoModel:
             return self._camera.render(d, extra)
 
 
-__all__ = ["NEW_OBJECT_COLORS", "TIP_RADIUS_M", "SimVideoModel", "parse_pick_place", "requested_turn_deg"]
+__all__ = ["NEW_OBJECT_COLORS", "TIP_RADIUS_M", "SimVideoModel", "asks_alignment", "parse_pick_place",
+           "requested_turn_deg"]
