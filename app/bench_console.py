@@ -599,6 +599,11 @@ def _console_clicks(page, cfg: ConsoleBenchConfig, runs_root: Path) -> tuple[lis
 
         expect(page.get_by_role("button", name="E-STOP")).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
         load_s = time.perf_counter() - t
+        # only the controlling browser's clicks decide: take control with the console's token first
+        token = page.get_by_text("Control token", exact=True).first.locator("xpath=ancestor::div[2]")
+        token.locator("input").first.fill(app.api_token)
+        page.get_by_role("button", name="Take control").click()
+        expect(page.get_by_text("You control this console.")).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
         worker = threading.Thread(target=episode_side, name="bench-decisions", daemon=True)
         worker.start()
         acks_ms, offset = _click_series(page, approve, acks, cfg, want.release, disables=True)

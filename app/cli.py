@@ -128,7 +128,8 @@ def cmd_console(args: argparse.Namespace) -> int:
 
             stream = ConsoleRerunStream(app, args.rerun)
         app.start()
-        _progress(f"NovaPlan console on {app.url} (Ctrl-C to quit)")
+        _progress(f"NovaPlan console on {app.url} (Ctrl-C to quit); control token: {app.api_token} "
+                  "(paste it under Control > Take control to decide; other browsers only watch)")
         if stream is not None:
             _progress(f"streaming the episode to rerun: {args.rerun}")
         if app.api_url is not None:

@@ -1,12 +1,15 @@
-"""End to end through a real browser: the operator approves a rollout and a motion, the arm moves.
+"""End to end through a real browser: the operator approves every decision of a step, the arm moves.
 
 Starts the console on a free local port with the block-stacking episode, drives
-headless Chromium with Playwright, and checks the effect on the live simulated
-world (joint positions), not just on the page.
+headless Chromium with Playwright (the page takes control with the console's token,
+then approves the proposal, the top rollout, the flow, the grasp, the motion and the
+verdict), and checks the effect on the live simulated world (joint positions), not
+just on the page.
 """
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 from pathlib import Path
@@ -59,8 +62,28 @@ def _wait_enabled(button, app, deadline: float) -> None:
     pytest.fail(f"button still disabled at the deadline; status: {app.status_text}")
 
 
+def _approve_until(page, app, kind: str, deadline: float) -> None:
+    """Approve every pending request (proposal, flow, grasp) up to one of ``kind``."""
+    approvals = {"review_proposal": "Approve proposal", "choose_flow": "Keep flow", "choose_grasp": "Keep grasp"}
+    while time.monotonic() < deadline:
+        pending = app.session.pending
+        if pending is not None and pending.kind == kind:
+            return
+        if pending is not None and pending.kind in approvals:
+            button = page.get_by_role("button", name=approvals[pending.kind], exact=True)
+            _wait_enabled(button, app, deadline)
+            button.click()
+            while app.session.pending is pending and time.monotonic() < deadline:
+                time.sleep(0.1)
+            continue
+        if not app.episode_running:
+            pytest.fail(f"the episode ended before {kind} was asked; status: {app.status_text}")
+        time.sleep(0.25)
+    pytest.fail(f"no {kind} request before the deadline; status: {app.status_text}")
+
+
 def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
-    """Approve the top rollout and the motion in the browser; the simulated arm must move."""
+    """Approve every decision of the first step in the browser; the simulated arm must move."""
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing")
     from playwright.sync_api import expect, sync_playwright
@@ -87,11 +110,16 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
             estop = page.get_by_role("button", name="E-STOP")
             expect(estop).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
             expect(estop).to_be_enabled()
+            page.get_by_text("Control token", exact=True).first.locator("xpath=ancestor::div[2]").locator(
+                "input").first.fill(app.api_token)
+            page.get_by_role("button", name="Take control").click()
+            expect(page.get_by_text("You control this console.")).to_be_visible(timeout=30_000)
 
             approve = page.get_by_role("button", name="Approve top rollout")
             regenerate = page.get_by_role("button", name="Regenerate")
             choose_deadline = time.monotonic() + DECISION_TIMEOUT_S
             while True:
+                _approve_until(page, app, "choose_rollout", choose_deadline)
                 _wait_enabled(approve, app, choose_deadline)
                 pending = app.session.pending
                 if pending is None or pending.kind != "choose_rollout":
@@ -113,6 +141,7 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
             approve.click()
 
             execute = page.get_by_role("button", name="Execute motion")
+            _approve_until(page, app, "approve_motion", time.monotonic() + DECISION_TIMEOUT_S)
             _wait_enabled(execute, app, time.monotonic() + DECISION_TIMEOUT_S)
             if app.session.pending is None or app.session.pending.kind != "approve_motion":
                 pytest.fail(f"'Execute motion' enabled but the session waits for {app.session.pending!r}")
@@ -136,6 +165,18 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
                 f"arm joints changed by at most {moved:.4f} rad within {MOTION_TIMEOUT_S} s; status: {app.status_text}"
             )
             assert page.locator("img").count() > 0
+
+            confirm = page.get_by_role("button", name="Confirm verdict")
+            _wait_enabled(confirm, app, time.monotonic() + MOTION_TIMEOUT_S)
+            confirm.click()
+            events_path = Path(app.runner.log.dir) / "events.jsonl"
+            deadline = time.monotonic() + 30.0
+            confirmed: list[dict] = []
+            while not confirmed and time.monotonic() < deadline:
+                confirmed = [e for e in map(json.loads, events_path.read_text().splitlines())
+                             if e["kind"] == "decision_made" and e.get("kind_") == "confirm_verification"]
+                time.sleep(0.2)
+            assert confirmed and confirmed[0]["action"] == "confirm", "the verdict confirmation was not logged"
         finally:
             if page is not None:
                 try:

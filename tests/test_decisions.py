@@ -229,3 +229,27 @@ def test_bounded_recovery_pauses_for_the_operator_who_may_grant_one_more(tmp_pat
     assert res.executed_steps == 3 and res.error is None and res.success
     req = next(r for r, _ in sup.seen if r.kind == "review_recovery" and r.payload["exhausted"])
     assert req.default.action == "abort" and "1 recovery attempts used" in req.summary
+
+
+def test_pause_holds_the_motion_at_its_tick_until_resumed(tmp_path):
+    import threading
+    import time
+
+    events = []
+    runner = EpisodeRunner(SimWorld(0), make_task("block_stacking", 0), Scripted(), NovaPlanConfig(),
+                           runs_root=tmp_path, seed=0, listeners=[events.append])
+    tick = runner._pacer(1)
+    runner.paused.set()
+    t = threading.Thread(target=tick, args=(0.0,), daemon=True)
+    t.start()
+    time.sleep(0.3)
+    assert t.is_alive()  # held: the controller's next physics step waits for this tick
+    runner.paused.clear()
+    t.join(timeout=2.0)
+    assert not t.is_alive()
+    resumed = next(e for e in events if e.kind == "resumed")
+    assert resumed.data == {} and any(e.kind == "paused" for e in events)
+    logged = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
+    held = next(e for e in logged if e["kind"] == "resumed")["held_s"]
+    assert 0.25 < held < 2.0
+    runner.log.close()

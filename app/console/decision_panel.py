@@ -1,8 +1,11 @@
-"""The decision panel: E-STOP, the status line and one button per decision action.
+"""The decision panel: E-STOP, the status line, Abort, and the rollout and motion decisions.
 
-A button is enabled only while the pending request accepts its action; clicking
-any decision button disables them all at once, so a double click cannot answer
-the next request by accident.
+E-STOP is always visible and works from every browser (stopping the arm is never
+withheld from someone watching it). Abort answers whatever is pending. The rollout
+(``choose_rollout``) and motion (``approve_motion``) panels follow ``KindPanel``: a
+control is enabled only while the pending request accepts its action, and a click
+disables the panel before the answer is sent, so a double click cannot answer the
+next request by accident.
 """
 
 from __future__ import annotations
@@ -12,10 +15,14 @@ from typing import Any
 
 import viser
 
+from app.console.control import ControlGate, Gate
+from app.console.panel_base import KindPanel
 from novaplan_core.supervisor import Decision, DecisionRequest
 
 _NO_CANDIDATES = "-"
 """Dropdown entry shown while no rollout can be picked."""
+DEFAULT_MORE = 4
+"""Candidates the "More rollouts" count starts at."""
 
 
 def _safety_markdown(safety: Any) -> str:
@@ -31,7 +38,7 @@ def _safety_markdown(safety: Any) -> str:
 
 
 class DecisionPanel:
-    """Buttons that answer the operator session's pending request.
+    """E-STOP, the status line, Abort, auto-approve and "Start episode".
 
     Args:
         server: The viser server to build the GUI on.
@@ -39,7 +46,7 @@ class DecisionPanel:
         on_estop: Called when E-STOP is pressed.
         on_auto_approve: Called with the new value of the auto-approve checkbox.
         on_start: Called when "Start episode" is pressed.
-        on_candidate: Called with a rollout ID when the operator selects one to inspect.
+        gate: Says whether a GUI event's client may decide (None: everyone may).
     """
 
     def __init__(
@@ -50,9 +57,12 @@ class DecisionPanel:
         on_estop: Callable[[], None],
         on_auto_approve: Callable[[bool], None],
         on_start: Callable[[], None],
-        on_candidate: Callable[[int], None],
+        gate: Gate | None = None,
+        on_pause: Callable[[bool], None] | None = None,
     ):
         self._on_decision = on_decision
+        self._on_pause = on_pause
+        self._gate: Gate = gate or (lambda _event: True)
         self._request: DecisionRequest | None = None
         gui = server.gui
         self.estop = gui.add_button(
@@ -63,96 +73,161 @@ class DecisionPanel:
         )
         self.estop.on_click(lambda _: on_estop())
         self.status = gui.add_markdown("**Not started**")
+        self.control_order = self.status.order + 0.7
+        """viser order for the per-client "Control" folder, just below the status."""
         with gui.add_folder("Decision"):
-            self.approve = gui.add_button("Approve top rollout", disabled=True, color="green")
-            self.rollout = gui.add_dropdown("Rollout ID", (_NO_CANDIDATES,), disabled=True)
-            self.pick = gui.add_button("Pick rollout", disabled=True)
-            self.regenerate = gui.add_button("Regenerate", disabled=True)
-            self.safety = gui.add_markdown("", visible=False)
-            self.execute = gui.add_button("Execute motion", disabled=True, color="green")
-            self.abort = gui.add_button("Abort", disabled=True, color="orange")
+            self.abort = gui.add_button("Abort", disabled=True, color="orange",
+                                        hint="Answer the pending decision with abort: the episode ends.")
             self.auto_approve = gui.add_checkbox(
-                "Auto-approve",
+                "Autonomous (auto-approve)",
                 False,
-                hint="Answer every decision with its default (the top rollout; execute if safe).",
+                hint="Autonomous mode: answer every decision with its default (the planner's choice; execute if "
+                     "safe). Untick for supervised mode (every decision waits for you).",
             )
+            self.pause = gui.add_button("Pause motion", icon=viser.Icon.PLAYER_PAUSE,
+                                        hint="Hold the arm where it is (the motion resumes where it stopped).")
             self.start = gui.add_button("Start episode", disabled=True, visible=False)
-        self.approve.on_click(lambda _: self._answer(Decision("approve", note="console: approve top rollout")))
-        self.pick.on_click(lambda _: self._pick())
-        self.regenerate.on_click(lambda _: self._answer(Decision("regenerate", note="console")))
-        self.execute.on_click(lambda _: self._answer(Decision("execute", note="console")))
-        self.abort.on_click(lambda _: self._answer(Decision("abort", note="console: abort button")))
-        self.auto_approve.on_update(lambda _: on_auto_approve(bool(self.auto_approve.value)))
-        self.start.on_click(lambda _: on_start())
-        self.rollout.on_update(lambda _: self._candidate_selected(on_candidate))
-        self._decision_buttons = (self.approve, self.pick, self.regenerate, self.execute, self.abort)
+        self.abort.on_click(self._abort_clicked)
+        self.pause.on_click(self._pause_clicked)
+        self.auto_approve.on_update(lambda event: self._auto_changed(event, on_auto_approve))
+        self.start.on_click(lambda event: on_start() if self._gate(event) else None)
 
     def set_status(self, markdown: str) -> None:
         """Replace the status line."""
         if self.status.content != markdown:
             self.status.content = markdown
 
-    def show_request(self, request: DecisionRequest | None, top_rollout: int | None = None) -> None:
-        """Enable exactly the buttons that answer ``request`` (all off for ``None``).
-
-        Args:
-            request: The pending request, or None when nothing is pending.
-            top_rollout: The candidate to preselect in the rollout dropdown.
-        """
+    def show_request(self, request: DecisionRequest | None) -> None:
+        """Enable Abort while anything is pending."""
         self._request = request
-        kind = request.kind if request is not None else None
-        payload = request.payload if request is not None else {}
-        choosing = kind == "choose_rollout"
-        ids = [int(i) for i in payload.get("rollout_ids", [])] if choosing else []
-        if choosing:
-            options = tuple(str(i) for i in ids) or (_NO_CANDIDATES,)
-            self.rollout.options = options
-            preselect = str(top_rollout) if top_rollout in ids else options[0]
-            self.rollout.value = preselect  # type: ignore[misc]  # viser types the setter via its props mixin
-        safety = payload.get("safety") if kind == "approve_motion" else None
-        safe = (
-            bool(safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", True))
-            if safety is not None
-            else True
-        )
-        if kind == "approve_motion":
-            self.safety.content = _safety_markdown(safety) or "**Safety check:** no report"
-            self.safety.visible = True
-        self.approve.disabled = not choosing
-        self.rollout.disabled = not (choosing and ids)
-        self.pick.disabled = not (choosing and ids)
-        self.regenerate.disabled = not choosing
-        self.execute.disabled = not (kind == "approve_motion" and safe)
         self.abort.disabled = request is None
 
-    def show_safety(self, safety: Any) -> None:
-        """Show a planned motion's safety report (before the approval request arrives)."""
-        text = _safety_markdown(safety)
-        self.safety.content = text
-        self.safety.visible = bool(text)
-
     def disable_all(self) -> None:
-        """Disable every decision control (after a click, on E-STOP or at the end)."""
-        for button in self._decision_buttons:
-            button.disabled = True
-        self.rollout.disabled = True
+        """Disable Abort (on E-STOP or at the end)."""
+        self._request = None
+        self.abort.disabled = True
 
     def set_start_available(self, available: bool) -> None:
         """Show and enable "Start episode" when no episode is running."""
         self.start.visible = available
         self.start.disabled = not available
 
-    def _answer(self, decision: Decision) -> None:
-        self.disable_all()
-        self._on_decision(decision)
+    def _pause_clicked(self, event: Any) -> None:
+        if self._on_pause is None or not self._gate(event):
+            return
+        paused = self.pause.label == "Pause motion"
+        self._on_pause(paused)
+        self.pause.label = "Resume motion" if paused else "Pause motion"
+        self.pause.icon = viser.Icon.PLAYER_PLAY if paused else viser.Icon.PLAYER_PAUSE
 
-    def _pick(self) -> None:
+    def _abort_clicked(self, event: Any) -> None:
+        if self._request is None or not self._gate(event):
+            return
+        self._request = None
+        self.abort.disabled = True
+        self._on_decision(Decision("abort", note="console: abort button"))
+
+    def _auto_changed(self, event: Any, on_auto_approve: Callable[[bool], None]) -> None:
+        if self._gate(event):
+            on_auto_approve(bool(self.auto_approve.value))
+        else:  # a viewer ticked it: put it back (this comes back here as a server-side update)
+            self.auto_approve.value = not self.auto_approve.value  # type: ignore[misc]  # viser's setter
+
+
+class RolloutChoicePanel(KindPanel):
+    """Approve the top rollout, pick or rescore another, ask for more, or regenerate (``choose_rollout``)."""
+
+    def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate,
+                 on_candidate: Callable[[int], None], control: ControlGate | None = None):
+        super().__init__("choose_rollout", submit, gate)
+        self._top: int | None = None
+        gui = server.gui
+        with gui.add_folder("Rollout choice"):
+            self.approve = self.button(gui.add_button("Approve top rollout", disabled=True, color="green"),
+                                       lambda: Decision("approve", note="console: approve top rollout"))
+            self.rollout = gui.add_dropdown("Rollout ID", (_NO_CANDIDATES,), disabled=True)
+            self.pick = self.button(gui.add_button("Pick rollout", disabled=True), lambda: self._selected("pick"))
+            self.rescore = self.button(gui.add_button("Rescore selected", disabled=True),
+                                       lambda: self._selected("rescore"))
+            self.count = gui.add_number("More count", DEFAULT_MORE, min=1, max=16, step=1, disabled=True)
+            self.more = self.button(gui.add_button("More rollouts", disabled=True), self._more)
+            self.regenerate = self.button(gui.add_button("Regenerate", disabled=True),
+                                          lambda: Decision("regenerate", note="console"))
+        self._controls += [self.rollout, self.count]
+        if control is not None:
+            control.guard(self.count)
+        self.rollout.on_update(lambda _: self._candidate_selected(on_candidate))
+
+    def set_top(self, rollout_id: int | None) -> None:
+        """The candidate to preselect in the dropdown (the best-scored one)."""
+        self._top = rollout_id
+
+    def fill(self, request: DecisionRequest) -> None:
+        payload = request.payload
+        ids = [int(i) for i in payload.get("rollout_ids", [])]
+        options = tuple(str(i) for i in ids) or (_NO_CANDIDATES,)
+        self.rollout.options = options
+        default_id = request.default.rollout_id
+        preselect = default_id if default_id in ids else self._top
+        self.rollout.value = str(preselect) if preselect in ids else options[0]  # type: ignore[misc]
+        if payload.get("max_more"):
+            self.count.max = int(payload["max_more"])
+
+    def enable(self, request: DecisionRequest) -> None:
+        has_ids = bool(request.payload.get("rollout_ids"))
+        self.approve.disabled = False
+        self.regenerate.disabled = False
+        self.more.disabled = False
+        self.count.disabled = False
+        for handle in (self.rollout, self.pick, self.rescore):
+            handle.disabled = not has_ids
+
+    def _selected(self, action: str) -> Decision | None:
         value = self.rollout.value
         if value == _NO_CANDIDATES:
-            return
-        self._answer(Decision("pick", rollout_id=int(value), note="console: pick rollout"))
+            return None
+        return Decision(action, rollout_id=int(value), note=f"console: {action} rollout")
+
+    def _more(self) -> Decision:
+        n = max(1, int(round(float(self.count.value))))
+        return Decision("more", data={"count": n}, note=f"console: {n} more rollouts")
 
     def _candidate_selected(self, on_candidate: Callable[[int], None]) -> None:
         value = self.rollout.value
         if value != _NO_CANDIDATES:
             on_candidate(int(value))
+
+
+class MotionPanel(KindPanel):
+    """Execute or reject the planned motion (``approve_motion``), with its safety report."""
+
+    def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate):
+        super().__init__("approve_motion", submit, gate)
+        gui = server.gui
+        with gui.add_folder("Motion"):
+            self.safety = gui.add_markdown("", visible=False)
+            self.ghost = gui.add_checkbox("Show ghost arm", True,
+                                          hint="Translucent stick figures of the arm where the planned motion "
+                                               "grasps and releases.")
+            self.execute = self.button(gui.add_button("Execute motion", disabled=True, color="green"),
+                                       lambda: Decision("execute", note="console"))
+            self.reject = self.button(gui.add_button("Reject motion", disabled=True),
+                                      lambda: Decision("reject", note="console: motion rejected"))
+
+    def fill(self, request: DecisionRequest) -> None:
+        safety = request.payload.get("safety")
+        self.safety.content = _safety_markdown(safety) or "**Safety check:** no report"
+        self.safety.visible = True
+
+    def enable(self, request: DecisionRequest) -> None:
+        safety = request.payload.get("safety")
+        safe = (bool(safety.get("ok") if isinstance(safety, dict) else getattr(safety, "ok", True))
+                if safety is not None else True)
+        self.execute.disabled = not safe
+        self.reject.disabled = False
+
+    def show_safety(self, safety: Any) -> None:
+        """Show a planned motion's safety report (before the approval request arrives)."""
+        text = _safety_markdown(safety)
+        self.safety.content = text
+        self.safety.visible = bool(text)

@@ -22,13 +22,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import viser
 
-from app.console.decision_panel import DecisionPanel
+from app.console.control import ControlGate, answer_gate
+from app.console.decision_panel import DecisionPanel, MotionPanel, RolloutChoicePanel
+from app.console.flow_panel import FlowPanel
+from app.console.grasp_panel import GraspPanel
+from app.console.grasp_view import GraspView, key_configurations
+from app.console.panel_base import KindPanel
+from app.console.proposal_panel import ProposalPanel
 from app.console.pump import UiPump
+from app.console.recovery_panel import RecoveryPanel
+from app.console.replay import ReplayPanel
 from app.console.rollout_panel import RolloutPanel, top_rollout_id
 from app.console.scene_view import SceneView, add_layer_controls
 from app.console.status import ConsoleStatus, RolloutProgressView
+from app.console.verification_panel import VerificationPanel
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.injection import Injection
@@ -63,8 +73,9 @@ class ConsoleApp:
         grasp_proposer: grasp backend for the episode (None: the built-in sampler).
         api_port: Port of the HTTP API (``app.api``) served beside the console on ``host``
             (0: any free port; None: no API).
-        api_token: Bearer token that controlling API requests must carry (None: a fresh
-            ``secrets.token_urlsafe`` one; see ``api_token``).
+        api_token: The control token: controlling API requests carry it as a bearer token, and a
+            browser that enters it becomes the console's one controlling client (the others only
+            watch). None: a fresh ``secrets.token_urlsafe`` one; see ``api_token``.
         injections: failures to inject into the simulated world (``novaplan_core.sim.injection``),
             for recovery demos.
     """
@@ -105,12 +116,17 @@ class ConsoleApp:
         self._scene: SceneView | None = None
         self._decisions: DecisionPanel | None = None
         self._rollouts: RolloutPanel | None = None
+        self._control: ControlGate | None = None
+        self._panels: dict[str, KindPanel] = {}
+        self._grasp_view: GraspView | None = None
         self._runner: EpisodeRunner | None = None
         self._thread: threading.Thread | None = None
         self._result: EpisodeResult | None = None
         self._top_rollout: int | None = None
         self._episode_lock = threading.Lock()
         self._stopped = False
+        self._paused = False
+        self._replay: ReplayPanel | None = None
         self._api_port = api_port
         self._api_token = api_token if api_token is not None else secrets.token_urlsafe(24)
         self._api: Any = None
@@ -170,6 +186,16 @@ class ConsoleApp:
         return self._api.url if self._api is not None else None
 
     @property
+    def control(self) -> ControlGate | None:
+        """Who controls the console's decisions (after ``start``)."""
+        return self._control
+
+    @property
+    def panels(self) -> dict[str, KindPanel]:
+        """The decision panels by request kind (after ``start``)."""
+        return dict(self._panels)
+
+    @property
     def episode_running(self) -> bool:
         """True while the episode thread is alive."""
         return self._thread is not None and self._thread.is_alive()
@@ -181,18 +207,36 @@ class ConsoleApp:
         server = viser.ViserServer(host=self._host, port=self._port, label="NovaPlan console", verbose=False)
         self._server = server
         server.gui.configure_theme(control_width="large", show_share_button=False)
+        gate = self._may_decide
         self._decisions = DecisionPanel(
             server,
             on_decision=self._submit,
             on_estop=self.estop,
             on_auto_approve=self._session.set_auto_approve,
             on_start=self._start_clicked,
-            on_candidate=lambda rid: self._pump.post(("candidate", rid)),
+            gate=gate,
+            on_pause=self.pause,
         )
         self._progress_view = RolloutProgressView(server.gui, self._status,
                                                   order=self._decisions.status.order + 0.5)
-        self._rollouts = RolloutPanel(server)
+        self._control = control = ControlGate(server, self._api_token, order=self._decisions.control_order)
         self._scene = SceneView(server, self._world)
+        self._grasp_view = GraspView(server, self._world)
+        submit = self._submit
+        # Panels in the loop's order within a step; the rollout images sit under the rollout choice.
+        panels: list[KindPanel] = [ProposalPanel(server, submit=submit, gate=gate, control=control)]
+        panels.append(RolloutChoicePanel(server, submit=submit, gate=gate, control=control,
+                                         on_candidate=lambda rid: self._pump.post(("candidate", rid))))
+        self._rollouts = RolloutPanel(server)
+        panels += [
+            FlowPanel(server, submit=submit, gate=gate),
+            GraspPanel(server, self._grasp_view, submit=submit, gate=gate, control=control),
+            MotionPanel(server, submit=submit, gate=gate),
+            VerificationPanel(server, submit=submit, gate=gate),
+            RecoveryPanel(server, submit=submit, gate=gate, control=control),
+        ]
+        self._panels = {p.kind: p for p in panels}
+        self._replay = ReplayPanel(server, self._runs_root, self._world.model)
         add_layer_controls(server, self._scene)
         self._pump.start()
         if self._api_port is not None:
@@ -233,10 +277,25 @@ class ConsoleApp:
                 grasp_proposer=self._grasp_proposer,
                 injections=self._injections,
             )
+            if self._paused:
+                self._runner.paused.set()
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()
         if self._decisions is not None:
             self._decisions.set_start_available(False)
+
+    def pause(self, paused: bool = True) -> None:
+        """Hold the executing motion at its next tick (``paused``) or let it go on; a no-op between motions."""
+        self._paused = bool(paused)
+        if self._runner is not None:
+            (self._runner.paused.set if paused else self._runner.paused.clear)()
+        self._status.set_note("Motion paused: the arm holds its pose." if paused else "Motion resumed.")
+        self._pump.post(("refresh", None))
+
+    @property
+    def replay(self) -> ReplayPanel | None:
+        """The replay folder (after ``start``)."""
+        return self._replay
 
     def estop(self) -> None:
         """E-STOP: halt the arm, abort the episode and lock the decision buttons."""
@@ -247,6 +306,8 @@ class ConsoleApp:
         if self._decisions is not None:
             self._decisions.disable_all()
             self._decisions.set_start_available(False)
+        for panel in self._panels.values():
+            panel.show_request(None)
         self._pump.post(("refresh", None))
 
     def stop(self) -> None:
@@ -309,12 +370,14 @@ class ConsoleApp:
         if kind == "event":
             self._show_event(value, self._scene, self._rollouts, self._decisions)
         elif kind == "request":
-            if not self._status.finished:
-                self._decisions.show_request(value, self._top_rollout)
+            request = value if not self._status.finished else None
+            self._decisions.show_request(request)
+            for panel in self._panels.values():
+                panel.show_request(request)
         elif kind == "candidate":
             self._rollouts.show_candidate_flow(int(value))
         elif kind == "episode_end":
-            self._decisions.disable_all()
+            self._disable_decisions()
             self._scene.sync_robot()
         self._decisions.set_status(self._status.text)
         if self._progress_view is not None:
@@ -324,12 +387,19 @@ class ConsoleApp:
         self, event: EpisodeEvent, scene: SceneView, rollouts: RolloutPanel, decisions: DecisionPanel
     ) -> None:
         data = event.data
+        for panel in self._panels.values():
+            panel.show_event(event)
         if event.kind == "observation":
             scene.show_observation(data["obs"])
             scene.sync_robot()
+            if self._grasp_view is not None:
+                self._grasp_view.clear_ghost()
         elif event.kind == "rollouts_scored":
             scores = list(data.get("scores", []))
             self._top_rollout = top_rollout_id(scores)
+            choice = self._panels.get("choose_rollout")
+            if isinstance(choice, RolloutChoicePanel):
+                choice.set_top(self._top_rollout)
             rollouts.show_scored(
                 data["grid_image"],
                 list(data.get("flow_images", [])),
@@ -343,12 +413,32 @@ class ConsoleApp:
             scene.show_path(data.get("Ts_world_tcp"))
             scene.show_grounded_cloud(data.get("points_world"), data.get("colors"))
         elif event.kind == "trajectory_planned":
-            decisions.show_safety(data.get("safety"))
+            self._show_motion(data)
+        elif event.kind == "executed" and self._grasp_view is not None:
+            self._grasp_view.clear_ghost()
         elif event.kind in ("episode_done", "error", "aborted"):
-            decisions.disable_all()
+            self._disable_decisions()
             scene.sync_robot()
         else:
             scene.sync_robot()
+
+    def _show_motion(self, data: dict) -> None:
+        motion = self._panels.get("approve_motion")
+        if not isinstance(motion, MotionPanel):
+            return
+        motion.show_safety(data.get("safety"))
+        traj = data.get("traj")
+        if self._grasp_view is None or traj is None or not motion.ghost.value:
+            return
+        q = np.asarray(getattr(traj, "q", np.zeros((0, 7))))
+        gripper = np.asarray(getattr(traj, "gripper", np.zeros(0)))
+        self._grasp_view.show_ghosts(key_configurations(q, gripper))
+
+    def _disable_decisions(self) -> None:
+        if self._decisions is not None:
+            self._decisions.disable_all()
+        for panel in self._panels.values():
+            panel.show_request(None)
 
     def _redraw(self) -> None:
         if self._scene is not None:
@@ -359,6 +449,12 @@ class ConsoleApp:
                 self._progress_view.refresh()
 
     # -- viser callbacks -----------------------------------------------------------
+
+    def _may_decide(self, event: Any) -> bool:
+        """True if the GUI event comes from the controlling browser (viewers' clicks are ignored)."""
+        if self._control is None:
+            return False
+        return answer_gate(self._control, event)
 
     def _submit(self, decision: Decision) -> None:
         try:

@@ -31,8 +31,13 @@ _ACTIVITY: dict[str, str] = {
 """What the system is busy with after each event kind that needs no data to describe."""
 
 _WAITING: dict[str, str] = {
-    "choose_rollout": "approve the top rollout, pick another, regenerate or abort",
-    "approve_motion": "execute the planned motion or abort",
+    "review_proposal": "approve the proposed action, edit it or abort",
+    "choose_rollout": "approve the top rollout, pick, rescore, ask for more, regenerate or abort",
+    "choose_flow": "keep the chosen flow, force object or hand flow, or abort",
+    "choose_grasp": "keep the chosen grasp, pick another or abort",
+    "approve_motion": "execute the planned motion, reject it or abort",
+    "confirm_verification": "confirm the critic's verdict, mark success or failure, or abort",
+    "review_recovery": "approve the recovery, edit it (star, finger, prompt, mode) or abort",
 }
 """What the operator is asked to do for each decision kind."""
 

@@ -96,6 +96,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self.listeners = list(listeners)
         self.progress = progress or (lambda msg: None)
         self.stop_event = threading.Event()
+        self.paused = threading.Event()
         self.realtime_factor = realtime_factor
         self.kin = Fr3Kinematics(world.model)
         self.controller = SimArmController(world.scene, world.data, self.kin)

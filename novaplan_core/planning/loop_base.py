@@ -34,6 +34,8 @@ VIEWER_TICK_S = 1.0 / 60.0
 up to 60 Hz."""
 HEADLESS_TICK_S = 0.05
 """The same when nobody watches (``realtime_factor`` 0): enough for the task's watch hook (>= 10 Hz)."""
+PAUSE_POLL_S = 0.05
+"""How often a paused motion checks for resume or E-STOP, seconds."""
 MAX_REGENERATIONS = 6
 """Fresh candidate batches per step before the episode gives up."""
 
@@ -125,6 +127,8 @@ class LoopBase:
     grasp_proposer: Any
     planner: Planner
     log: EpisodeLog
+    paused: threading.Event
+    """Set: the executing motion holds at its next tick (the arm keeps its pose) until cleared."""
     _stage_s: dict[str, float]
     _planned: bool
 
@@ -155,12 +159,19 @@ class LoopBase:
         watch = getattr(self.task, "watch", None)
 
         def tick(t_sim: float) -> None:
-            nonlocal t_sim0
+            nonlocal t_sim0, t_wall0
             if t_sim0 is None:
                 t_sim0 = t_sim
             if watch is not None:  # ground-truth bookkeeping of the task's success check (never a decision)
                 watch(self.world)
             self._emit("tick", step)
+            if self.paused.is_set():  # hold here: the controller steps no physics until resumed or stopped
+                t_held = time.monotonic()
+                self._emit("paused", step, {"sim_time_s": t_sim})
+                while self.paused.is_set() and not self.stop_event.is_set():
+                    self.stop_event.wait(PAUSE_POLL_S)
+                t_wall0 += time.monotonic() - t_held  # the pause does not count as time to catch up
+                self._emit("resumed", step, {"held_s": time.monotonic() - t_held})
             if self.realtime_factor > 0:
                 ahead = (t_sim - t_sim0) / self.realtime_factor - (time.monotonic() - t_wall0)
                 if ahead > 0:

@@ -1,0 +1,231 @@
+"""3D overlays of the grasp and motion decisions: grasp candidates coloured by score, the motion's ghost arm.
+
+Candidates are one batched gripper mesh (the box model the collision filter uses) per
+group: the kept ones coloured by their S_total from red (low) to green (high), the
+chosen one on top in blue, and optionally the filtered-out ones in grey. Clicking a
+kept candidate reports its index in the candidate set (viser sends the instance index
+of a clicked batched mesh).
+
+The ghost arm is a cheap stand-in for a second FR3 mirror: the arm's joint anchors and
+the TCP at a few key joint configurations of the planned trajectory (where the gripper
+closes and where it opens again; the motion itself ends back at the park pose), as
+translucent stick figures with a gripper at the end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+import numpy as np
+import viser
+import viser.transforms as vtf
+
+from novaplan_core.grasping.gripper_model import BOX_HALVES, box_centres
+from novaplan_core.sim.world import SimWorld
+
+MAX_DRAWN = 500
+"""Most candidates drawn per group (kept: the best by score; filtered: an even sample)."""
+GREY = (150, 150, 150)
+CHOSEN_BLUE = (40, 110, 255)
+GHOST_CYAN = (80, 220, 255)
+
+_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+_BOX_FACES = np.array([
+    [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+    [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],
+], dtype=np.uint32)
+
+
+def gripper_mesh(opening_m: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float32 vertices and (F, 3) uint32 faces of the gripper's box model, gripper frame, metres."""
+    verts, faces = [], []
+    for k, (c, half) in enumerate(zip(box_centres(opening_m)[0], BOX_HALVES)):
+        verts.append(c + _BOX_CORNERS * half)
+        faces.append(_BOX_FACES + 8 * k)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def score_colors(scores: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: red for the lowest score of the batch through yellow to green for the highest."""
+    s = np.asarray(scores, dtype=np.float64)
+    if s.size == 0:
+        return np.zeros((0, 3), np.uint8)
+    span = float(s.max() - s.min())
+    t = (s - s.min()) / span if span > 1e-12 else np.ones_like(s)
+    r = np.where(t < 0.5, 1.0, 2.0 * (1.0 - t))
+    g = np.where(t < 0.5, 2.0 * t, 1.0)
+    return (np.stack([r, g, np.full_like(t, 0.15)], axis=1) * 230).astype(np.uint8)
+
+
+def _poses(Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    Ts = np.asarray(Ts, dtype=np.float64).reshape(-1, 4, 4)
+    return vtf.SO3.from_matrix(Ts[:, :3, :3]).wxyz.astype(np.float32), Ts[:, :3, 3].astype(np.float32)
+
+
+class GraspView:
+    """The grasp candidates of the pending grasp choice, and the planned motion's ghost arm."""
+
+    def __init__(self, server: viser.ViserServer, world: SimWorld):
+        self._server = server
+        self._world = world
+        self._verts, self._faces = gripper_mesh()
+        self._kept: viser.BatchedMeshHandle | None = None
+        self._filtered: viser.BatchedMeshHandle | None = None
+        self._chosen: viser.MeshHandle | None = None
+        self._kept_index = np.zeros(0, np.int64)
+        """Candidate index of each kept instance drawn."""
+        self._Ts = np.zeros((0, 4, 4))
+        """(G, 4, 4) T_world_tcp of every candidate of the set shown."""
+        self._ghost: list[Any] = []
+        self.show_filtered = False
+        self.on_pick: Callable[[int, Any], None] | None = None
+        """Called with (candidate index, viser click event) when a kept candidate is clicked."""
+        self._ghost_data = mujoco.MjData(world.model)
+
+    # -- grasp candidates ---------------------------------------------------------------------
+
+    def show_candidates(self, choice: Any) -> dict[str, int]:
+        """Draw the candidates of a ``GraspChoice``; returns how many were drawn per group."""
+        self.clear_candidates()
+        cands, sel = getattr(choice, "candidates", None), getattr(choice, "selection", None)
+        drawn = {"kept": 0, "filtered": 0}
+        if cands is None or sel is None or len(cands) == 0:
+            return drawn
+        scores = np.asarray(sel.scores, dtype=np.float64)
+        removed = np.array([r is not None for r in sel.removed_by])
+        kept = np.nonzero(~removed)[0]
+        kept = kept[np.argsort(-scores[kept])][:MAX_DRAWN]
+        gone = np.nonzero(removed)[0]
+        if gone.size > MAX_DRAWN:
+            gone = gone[np.linspace(0, gone.size - 1, MAX_DRAWN).astype(np.int64)]
+        Ts = np.asarray(cands.Ts_world_tcp)
+        self._Ts = Ts
+        with self._server.atomic():
+            if kept.size:
+                wxyz, pos = _poses(Ts[kept])
+                self._kept = self._server.scene.add_batched_meshes_simple(
+                    "/grasps/kept", self._verts, self._faces, wxyz, pos,
+                    batched_colors=score_colors(scores[kept]), opacity=0.55,
+                    cast_shadow=False, receive_shadow=False, lod="off")
+                self._kept_index = kept
+                self._kept.on_click(self._clicked)
+            if gone.size:
+                wxyz, pos = _poses(Ts[gone])
+                self._filtered = self._server.scene.add_batched_meshes_simple(
+                    "/grasps/filtered", self._verts, self._faces, wxyz, pos, batched_colors=GREY,
+                    opacity=0.25, cast_shadow=False, receive_shadow=False, lod="off", visible=self.show_filtered)
+            index = getattr(choice, "index", None)
+            self.mark_chosen(np.asarray(Ts[index]) if index is not None else getattr(choice.grasp, "T_world_tcp", None))
+        drawn["kept"], drawn["filtered"] = int(kept.size), int(gone.size)
+        return drawn
+
+    def mark_chosen(self, T_world_tcp: np.ndarray | None) -> None:
+        """Draw (or move) the highlighted gripper at ``T_world_tcp`` (4, 4), world frame."""
+        if self._chosen is not None:
+            self._chosen.remove()
+            self._chosen = None
+        if T_world_tcp is None:
+            return
+        wxyz, pos = _poses(T_world_tcp)
+        self._chosen = self._server.scene.add_mesh_simple(
+            "/grasps/chosen", self._verts * 1.02, self._faces, color=CHOSEN_BLUE, opacity=0.9,
+            wxyz=wxyz[0], position=pos[0], cast_shadow=False)
+
+    def candidate_pose(self, index: int) -> np.ndarray | None:
+        """(4, 4) T_world_tcp of candidate ``index`` of the set shown, None if out of range."""
+        return self._Ts[index].copy() if 0 <= index < len(self._Ts) else None
+
+    def set_show_filtered(self, visible: bool) -> None:
+        """Show or hide the filtered-out candidates."""
+        self.show_filtered = visible
+        if self._filtered is not None:
+            self._filtered.visible = visible
+
+    def clear_candidates(self, keep_chosen: bool = False) -> None:
+        """Remove the candidate overlays (all but the chosen gripper if ``keep_chosen``)."""
+        for handle in (self._kept, self._filtered) + (() if keep_chosen else (self._chosen,)):
+            if handle is not None:
+                handle.remove()
+        self._kept = self._filtered = None
+        if not keep_chosen:
+            self._chosen = None
+        self._kept_index = np.zeros(0, np.int64)
+        self._Ts = np.zeros((0, 4, 4))
+
+    def _clicked(self, event: Any) -> None:
+        k = getattr(event, "instance_index", None)
+        if k is None or not 0 <= int(k) < self._kept_index.size or self.on_pick is None:
+            return
+        self.on_pick(int(self._kept_index[int(k)]), event)
+
+    # -- ghost arm ----------------------------------------------------------------------------
+
+    def show_ghosts(self, qs: np.ndarray) -> None:
+        """Translucent stick figures of the arm at each row of ``qs`` (K, 7), radians."""
+        self.clear_ghost()
+        for k, q in enumerate(np.asarray(qs, dtype=np.float64).reshape(-1, len(self._world.scene.arm_qpos_adr))):
+            self._add_ghost(q, f"/motion/ghost_{k}")
+
+    def _add_ghost(self, q: np.ndarray, name: str) -> None:
+        scene, model, data = self._world.scene, self._world.model, self._ghost_data
+        with self._world.lock:
+            np.copyto(data.qpos, self._world.data.qpos)
+        data.qpos[scene.arm_qpos_adr] = q
+        mujoco.mj_kinematics(model, data)
+        joints = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in scene.info.arm_joints]
+        base = data.xpos[model.jnt_bodyid[joints[0]]].copy()
+        chain = np.vstack([base[None], data.xanchor[joints], data.site_xpos[scene.tcp_site_id][None]])
+        segments = np.stack([chain[:-1], chain[1:]], axis=1).astype(np.float32)
+        with self._server.atomic():
+            self._ghost.append(self._server.scene.add_line_segments(
+                f"{name}/arm", segments, colors=GHOST_CYAN, thickness=0.012))
+            self._ghost.append(self._server.scene.add_batched_meshes_simple(
+                f"{name}/joints", *_sphere(), batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(chain), 1)),
+                batched_positions=chain.astype(np.float32), batched_colors=GHOST_CYAN, opacity=0.45,
+                cast_shadow=False, receive_shadow=False))
+            R = data.site_xmat[scene.tcp_site_id].reshape(3, 3)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, data.site_xpos[scene.tcp_site_id]
+            wxyz, pos = _poses(T)
+            self._ghost.append(self._server.scene.add_mesh_simple(
+                f"{name}/gripper", self._verts, self._faces, color=GHOST_CYAN, opacity=0.4,
+                wxyz=wxyz[0], position=pos[0], cast_shadow=False))
+
+    def clear_ghost(self) -> None:
+        """Remove the ghost arm."""
+        for handle in self._ghost:
+            handle.remove()
+        self._ghost = []
+
+
+def _sphere(radius_m: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """A small octahedron standing in for a joint sphere: (6, 3) float32 vertices, (8, 3) uint32 faces."""
+    v = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32) * radius_m
+    f = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]], np.uint32)
+    return v, f
+
+
+def key_configurations(q: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(K, 7) joint angles where the trajectory's gripper closes and where it opens again (else its end).
+
+    Args:
+        q: (N, 7) joint angles, radians.
+        gripper: (N,) commanded half-opening per finger, metres.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    g = np.asarray(gripper, dtype=np.float64).reshape(-1)
+    if len(q) == 0:
+        return np.zeros((0, 7))
+    if len(g) != len(q) or len(g) < 2:
+        return q[-1:]
+    mid = 0.5 * (g.max() + g.min())
+    closed = g < mid
+    if g.max() - g.min() < 1e-4 or not closed.any():
+        return q[-1:]
+    picks = [int(np.argmax(closed))]  # first sample with the gripper closed: the grasp
+    after = np.nonzero(~closed[picks[0]:])[0]
+    if after.size:
+        picks.append(picks[0] + int(after[0]))  # first sample open again: the release
+    return q[picks]
