@@ -230,3 +230,66 @@ def test_viewer_without_the_token_cannot_decide(tmp_path: Path) -> None:
             for browser in browsers:
                 browser.close()
             app.stop()
+
+
+def test_moving_the_star_in_the_browser_moves_the_imagined_push(tmp_path: Path) -> None:
+    """misplace@1 runs autonomously; at the recovery the operator moves the star 6 px and submits the edit.
+
+    The recovery's rollouts are conditioned on the observation with the star where the operator put
+    it (read back from the proposal the loop imagined), and the simulated video model's push goes
+    along the line through that point.
+    """
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is missing")
+    from playwright.sync_api import sync_playwright
+
+    from app.console import ConsoleApp
+    from novaplan_core.sim.injection import parse_injections
+    from novaplan_core.sim.star_reader import find_star
+
+    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=2,
+                     runs_root=tmp_path / "runs", autostart=False, realtime_factor=0.0, api_port=None,
+                     injections=parse_injections(["misplace@1"]))
+    imagined: list = []
+
+    def listen(ev) -> None:
+        if ev.kind == "recovery_proposed" and ev.data["plan"].mode == "non_prehensile":
+            app.session.set_auto_approve(False)  # runs before the request: the recovery waits for the page
+        if ev.kind == "rollouts_scored" and ev.step == 2:
+            imagined.append(ev.data["proposal"])
+
+    app.event_listeners.append(listen)
+    moved = None
+    with sync_playwright() as pw:
+        browsers: list = []
+        try:
+            app.session.set_auto_approve(True)
+            app.start()
+            page = _open(pw, app, browsers)
+            _take_control(page, app)
+            app.start_episode()
+            request = _wait(lambda: _pending(app, {"review_recovery"}), "the push recovery", app,
+                            timeout_s=2 * STEP_TIMEOUT_S)
+            u, v = request.payload["contact_px"]
+            moved = (float(round(u)), float(round(v)) + 6.0)
+            _wait(page.get_by_role("button", name="Submit recovery edit").is_enabled, "the edit button", app)
+            panel = app.panels["review_recovery"]
+            _fill(page, "Contact u", str(int(moved[0])))
+            _fill(page, "Contact v", str(int(moved[1])))
+            _wait(lambda: (float(panel.u.value), float(panel.v.value)) == moved, "the moved star on the server", app)
+            _click(page, app, "Submit recovery edit")
+            _wait(lambda: app.session.pending is not request, "the recovery edit to be taken", app)
+            app.session.set_auto_approve(True)
+            _wait(lambda: imagined, "the recovery's rollouts", app, timeout_s=STEP_TIMEOUT_S)
+            app.estop()
+            events = _events(app)
+        finally:
+            for browser in browsers:
+                browser.close()
+            app.stop()
+    made = [e for e in events if e["kind"] == "decision_made" and e.get("kind_") == "review_recovery"]
+    assert made and made[0]["action"] == "edit" and made[0]["data"]["contact_px"] == list(moved)
+    push = imagined[0]
+    assert push.mode == "non_prehensile" and push.contact_px == moved
+    star = find_star(push.first_frame)  # the conditioning image the video model read
+    assert star is not None and abs(star[0] - moved[0]) < 1.0 and abs(star[1] - moved[1]) < 1.0
