@@ -2,7 +2,9 @@
 
 A camera sees the top and one or two sides of a block; the top face still spans the
 whole footprint. From it come the flush directions of the footprint (local minima of its
-width over yaw: where a caliper lies flat against a side, rotating-calipers style), its
+width over yaw: where a caliper lies flat against a side, rotating-calipers style; for a
+non-convex footprint without such minima, e.g. a handle bar with a post, the directions most
+seen side faces point along and their right angles), its
 PCA axes, its centre, and, for a horizontal closing axis, the contacts a pad pair of
 given lateral half-width would make (the footprint's extremes inside the pad's slab).
 
@@ -28,6 +30,13 @@ MIN_PROMINENCE = 0.04
 """A flush direction's width rises by at least this fraction PROMINENCE_BINS degrees to either side.
 (A side lying flat against the caliper makes a V-shaped minimum; noise on a corner can
 make shallow spurious ones.)"""
+NORMAL_PEAK_DEG = 5
+"""Half-width of the window in which side-face normals vote for a flush direction, degrees."""
+NORMAL_PEAK_SHARE = 0.25
+"""A normal direction is flush when at least this share of the side-face points vote for it. (A round
+footprint's normals spread out: any 10-degree window holds ~6% of them.)"""
+MIN_SIDE_POINTS = 30
+"""Fewer side-face points than this and their normals elect no flush direction."""
 SIDE_BAND_M = 0.004
 """Points within this of a contact extreme count as that contact's face, metres."""
 _CHUNK_ELEMENTS = 1 << 17
@@ -37,6 +46,25 @@ _CHUNK_ELEMENTS = 1 << 17
 def cone_quality(cos_angle: np.ndarray, cos_mu: float) -> np.ndarray:
     """Friction-cone margin (cos a - cos mu) / (1 - cos mu), clipped to [0, 1]."""
     return np.clip((np.asarray(cos_angle) - cos_mu) / (1.0 - cos_mu), 0.0, 1.0)
+
+
+def _normal_peaks(normals: np.ndarray) -> np.ndarray:
+    """Yaw bins (of YAW_BINS over [0, pi)) that many side-face normals point along, and their normals.
+
+    Args:
+        normals: (F, 3) unit normals of footprint points; those within 60 deg of horizontal count.
+    """
+    side = normals[np.abs(normals[:, 2]) < 0.5]
+    if len(side) < MIN_SIDE_POINTS:
+        return np.zeros(0, dtype=np.int64)
+    k = np.floor((np.arctan2(side[:, 1], side[:, 0]) % np.pi) / (np.pi / YAW_BINS)).astype(np.int64) % YAW_BINS
+    hist = np.bincount(k, minlength=YAW_BINS).astype(float)
+    votes = sum(np.roll(hist, s) for s in range(-NORMAL_PEAK_DEG, NORMAL_PEAK_DEG + 1))
+    window = np.stack([np.roll(votes, s) for s in range(-MINIMUM_WINDOW, MINIMUM_WINDOW + 1)])
+    peaks = np.flatnonzero((votes >= window.max(axis=0)) & (votes >= NORMAL_PEAK_SHARE * len(side)))
+    # The parts are boxes: a face seen flush has flush neighbours at right angles (the camera sees a
+    # thin bar's top and ends, rarely its long faces).
+    return np.unique(np.r_[peaks, (peaks + YAW_BINS // 2) % YAW_BINS])
 
 
 @dataclass(frozen=True)
@@ -92,7 +120,12 @@ class Footprint:
         window = np.stack([np.roll(width, s) for s in range(-MINIMUM_WINDOW, MINIMUM_WINDOW + 1)])
         rise = np.minimum(np.roll(width, PROMINENCE_BINS), np.roll(width, -PROMINENCE_BINS)) - width
         minima = np.flatnonzero((width <= window.min(axis=0) + 1e-12) & (rise >= MIN_PROMINENCE * width))
-        if len(minima) == 0:  # a round footprint: every direction is flush
+        if len(minima) == 0:
+            # No V-shaped width minimum: a round footprint, or a non-convex one (a bar handle with a
+            # post, an L) whose width stays flat as it turns. The seen side faces still say which
+            # way they face; failing that, every direction is flush.
+            minima = _normal_peaks(normals[sel])
+        if len(minima) == 0:
             minima = np.arange(YAW_BINS)
         best = minima[np.argmin(width[minima])]
         perp = (best + YAW_BINS // 2) % YAW_BINS
@@ -142,6 +175,7 @@ class Footprint:
         xy_t = self.xy.T.copy()
         side = (np.abs(self.normals[:, 2]) < 0.5).astype(float)
         n_xy = self.normals[:, :2] * side[:, None]
+        n_norm = np.linalg.norm(n_xy, axis=1)
         chunk = max(8, _CHUNK_ELEMENTS // max(len(self.xy), 1))
         for s in range(0, C, chunk):
             sl = slice(s, s + chunk)
@@ -152,11 +186,14 @@ class Footprint:
             hi[sl] = np.where(slab, along, -np.inf).max(axis=1)
             count[sl] = slab.sum(axis=1)
             q = quality[sl]
-            for edge, sign in ((lo[sl], -1.0), (hi[sl], 1.0)):
+            # Normals are oriented away from the cloud's centroid, which on a non-convex footprint (a
+            # bar with posts behind it) flips some faces; a contact's face counts by its slant to the
+            # axis, whichever way its normal was turned.
+            proj = np.abs(dc @ n_xy.T)  # (c, F) |cos| of each side normal to the axis, times |n_xy|
+            for edge in (lo[sl], hi[sl]):
                 face = (slab & (np.abs(along - edge[:, None]) <= SIDE_BAND_M)).astype(float)
                 k = face @ side
-                mean_n = face @ n_xy
-                cos_a = sign * np.sum(mean_n * dc, axis=1) / np.maximum(np.linalg.norm(mean_n, axis=1), 1e-12)
+                cos_a = np.sum(face * proj, axis=1) / np.maximum(face @ n_norm, 1e-12)
                 q = np.minimum(q, np.where(k >= 3, cone_quality(cos_a, cos_mu), unseen_quality))
             quality[sl] = q
         return SlabContacts(lo=lo, hi=hi, count=count, quality=quality)

@@ -22,10 +22,18 @@ Two candidate sources fill the requested count:
    clipped corner is short), and the weaker contact's observed side-face normal (or
    ``unseen_contact_quality`` where the camera saw no side face).
 
+   The chord is compared with the footprint's width near the slab (``LOCAL_SLAB_FACTOR`` pad
+   widths), so a slab over the bar of a handle (bar plus posts, a non-convex footprint) is not
+   mistaken for one clipping a corner. A share (``offset_fraction``) of these candidates shifts the
+   TCP along the closing axis within the jaw's slack: the nearer pad meets the object first and
+   pushes it (a free block slides; a drawer slides out along its rail) until the far pad clamps.
+   That is how a fully open jaw fits around a handle bar whose front is closer than half the stroke.
+
 At least ``fallback_fraction`` of the candidates come from (2); (1) fills the rest and
 (2) tops up whatever (1) cannot find.
 
-S_conf = q_antipodal * (0.25 + 0.75 * s_vertical) * (1 - w_c + w_c * s_centred), in [0, 1]:
+S_conf = q_antipodal * (0.25 + 0.75 * s_vertical) * (1 - w_c + w_c * s_centred), in [0, 1]
+(shifted footprint candidates also times 1 - w_o + w_o * exp(-shift^2 / 2 s_o^2)):
 q_antipodal is the weaker contact's friction-cone margin, (cos a - cos mu) / (1 - cos mu);
 s_vertical rescales z . (0, 0, -1) from [min_approach_down, 1] to [0, 1]; s_centred =
 exp(-d^2 / 2 s^2) for the closing line's horizontal distance d from the footprint centre.
@@ -55,6 +63,10 @@ _ROUNDS = 4
 """Batches each candidate source may draw to fill its share."""
 _MIN_YIELD = 0.02
 """A source whose batch yields fewer candidates per sample than this stops drawing."""
+LOCAL_SLAB_FACTOR = 2.0
+"""The footprint width a slab's chord is compared with is taken in a slab this many pad widths wide."""
+OFFSET_MARGIN_M = 0.003
+"""A shifted candidate's farther pad stays at least this far beyond the object's face, metres."""
 
 
 def estimate_normals(points: np.ndarray, k: int = 30) -> np.ndarray:
@@ -110,6 +122,12 @@ class AntipodalGraspProposer:
     """w_c: weight of s_centred in S_conf."""
     footprint_points: int = 1500
     """At most this many cloud points are used for the footprint computations."""
+    offset_fraction: float = 0.3
+    """Share of footprint candidates whose TCP is shifted along the closing axis (see ``_closing_offsets``)."""
+    offset_scale_m: float = 0.01
+    """Shift along the closing axis at which s_offset is exp(-1/2), metres."""
+    offset_weight: float = 0.6
+    """w_o: weight of s_offset in the confidence of a shifted candidate (centred ones get 1)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_opening_m <= 0.2:
@@ -118,6 +136,11 @@ class AntipodalGraspProposer:
             raise GraspError(f"friction_cone_deg={self.friction_cone_deg}; allowed: (0, 90)")
         if not 0.0 <= self.fallback_fraction <= 1.0:
             raise GraspError(f"fallback_fraction={self.fallback_fraction}; allowed: [0, 1]")
+        if not 0.0 <= self.offset_fraction <= 1.0:
+            raise GraspError(f"offset_fraction={self.offset_fraction}; allowed: [0, 1]")
+        if self.offset_scale_m <= 0.0 or not 0.0 <= self.offset_weight <= 1.0:
+            raise GraspError(f"offset_scale_m={self.offset_scale_m} must be > 0 and offset_weight="
+                             f"{self.offset_weight} in [0, 1]")
         if not -1.0 <= self.min_approach_down < 1.0:
             raise GraspError(f"min_approach_down={self.min_approach_down}; allowed: [-1, 1)")
 
@@ -270,14 +293,33 @@ class AntipodalGraspProposer:
         seen = c.count >= 5
         # A slab that clips a corner (or passes off-centre over a round footprint) touches
         # faces slanted to the axis: its chord falls short of the full width, by cos(slant).
+        # The reference is the footprint's width near the slab, not over the whole object: on a
+        # non-convex footprint (a bar handle with its posts) a slab over the bar alone is short
+        # of the overall width without touching any slanted face.
         chord = np.where(seen, c.hi - c.lo, 0.0)
-        ratio = chord / np.maximum(fp.width_at(np.arctan2(x[:, 1], x[:, 0])), 1e-9)
+        near = fp.slab_contacts(x[:, :2], lat_seed, LOCAL_SLAB_FACTOR * PAD_HALF[1], cos_mu, 1.0)
+        ratio = chord / np.maximum(np.where(near.count > 0, near.hi - near.lo, 0.0), 1e-9)
         q_chord = cone_quality(np.minimum(ratio + _CHORD_TOLERANCE, 1.0), cos_mu)
         q = q_flush * q_chord * c.quality
         mid = np.where(seen, 0.5 * (np.where(seen, c.lo, 0.0) + np.where(seen, c.hi, 0.0)), 0.0)
-        tcp = np.c_[x[:, :2] * mid[:, None] + lat_dir * lat_seed[:, None], z_tcp]
-        width = chord
-        ok = seen & (width >= self.min_width_m) & (width <= self.max_opening_m) & (q > 0.0)
+        shift = self._closing_offsets(chord, gen)
+        tcp = np.c_[x[:, :2] * (mid + shift)[:, None] + lat_dir * lat_seed[:, None], z_tcp]
+        width = chord + 2.0 * np.abs(shift)  # the opening at which the nearer pad first touches
+        ok = seen & (chord >= self.min_width_m) & (width <= self.max_opening_m) & (q > 0.0)
         idx = np.flatnonzero(ok)
-        conf = self._score(q[idx], x[idx], z[idx], tcp[idx], fp)
+        s_off = np.exp(-0.5 * (shift[idx] / self.offset_scale_m) ** 2)
+        conf = self._score(q[idx], x[idx], z[idx], tcp[idx], fp) * (1.0 - self.offset_weight + self.offset_weight * s_off)
         return GraspSet(frames_from_axes(x[idx], z[idx], tcp[idx]), width[idx], conf)
+
+    def _closing_offsets(self, chord: np.ndarray, gen: np.random.Generator) -> np.ndarray:
+        """(C,) TCP shifts along the closing axis: 0 for most, uniform within the jaw's slack for some.
+
+        A jaw need not straddle the object centred: closing from an offset, the nearer pad meets the
+        object first and pushes it (a free block slides, a drawer handle slides with its drawer)
+        until the far pad clamps it. That is how a fully open gripper fits a handle whose bar sits
+        closer to the drawer front than half the stroke: the pads straddle the bar off-centre,
+        clear of the front. The score prefers centred grasps (``offset_weight``).
+        """
+        slack = np.maximum(0.5 * (self.max_opening_m - chord) - OFFSET_MARGIN_M, 0.0)
+        shift = gen.uniform(-1.0, 1.0, len(chord)) * slack
+        return np.where(gen.random(len(chord)) < self.offset_fraction, shift, 0.0)

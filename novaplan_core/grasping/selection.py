@@ -12,7 +12,8 @@ GraspGen's gripper frame: TCP origin between the pads, +Z approach, +X closing, 
 3. support: S_support = fraction of object points within ``support_radius_m`` of the
    closing region between the pads; g with S_support = 0 is dropped.
 
-Survivors are ranked by S_total = S_conf * S_support; the best is returned.
+Survivors are ranked by S_total = S_conf * S_support * S_clear, S_clear = 1 when they also keep
+``PREFERRED_CLEARANCE_M`` from the scene and ``TIGHT_FACTOR`` otherwise; the best is returned.
 """
 
 from __future__ import annotations
@@ -28,6 +29,12 @@ from novaplan_core.grasping.grasp_set import GraspSet
 from novaplan_core.grasping.gripper_model import collision_free, palm_lines, support_fraction
 from novaplan_core.grasping.top_grasp import Grasp
 
+PREFERRED_CLEARANCE_M = 0.005
+"""Survivors that keep every scene point this far from the gripper boxes rank ahead of tighter ones,
+metres: a visible-surface cloud misses the edges it sees at a grazing angle, so a grasp that passes
+the collision filter by a millimetre may still graze them."""
+TIGHT_FACTOR = 0.5
+"""S_total of a survivor that is collision free but not by ``PREFERRED_CLEARANCE_M`` is scaled by this."""
 REMOVED_CONTACT = "contact"
 REMOVED_COLLISION = "collision"
 REMOVED_NO_SUPPORT = "no_support"
@@ -42,7 +49,7 @@ class GraspSelection:
     best_index: int
     """Index of ``best`` in the candidate set."""
     scores: np.ndarray
-    """(G,) S_total = S_conf * S_support; 0 for filtered candidates."""
+    """(G,) S_total = S_conf * S_support * S_clear; 0 for filtered candidates."""
     support: np.ndarray
     """(G,) S_support; 0 where a candidate was filtered before scoring."""
     removed_by: tuple[str | None, ...]
@@ -131,6 +138,7 @@ def select_grasp(
 
     removed = np.full(G, None, dtype=object)
     alive = np.ones(G, dtype=bool)
+    tree: cKDTree | None = None
     if contact_points is not None:
         far = palm_line_distances(grasps, contact_points).max(axis=1) > cfg.contact_max_dist_m
         removed[far] = REMOVED_CONTACT
@@ -140,7 +148,8 @@ def select_grasp(
     if len(idx) and len(scene):
         sub = grasps.subset(idx)
         widths = np.maximum(sub.widths_m, opening)
-        free = collision_free(sub.Ts_world_tcp, widths, scene, cfg.collision_threshold_m, tree=cKDTree(scene))
+        tree = cKDTree(scene)
+        free = collision_free(sub.Ts_world_tcp, widths, scene, cfg.collision_threshold_m, tree=tree)
         removed[idx[~free]] = REMOVED_COLLISION
         alive[idx[~free]] = False
 
@@ -154,7 +163,16 @@ def select_grasp(
         removed[bare] = REMOVED_NO_SUPPORT
         alive[bare] = False
 
-    scores = np.where(alive, grasps.confidence * support, 0.0)
+    clear = np.zeros(G)
+    idx = np.flatnonzero(alive)
+    if len(idx):
+        clear[idx] = 1.0
+        if len(scene) and PREFERRED_CLEARANCE_M > cfg.collision_threshold_m:
+            sub = grasps.subset(idx)
+            roomy = collision_free(sub.Ts_world_tcp, np.maximum(sub.widths_m, opening), scene,
+                                   PREFERRED_CLEARANCE_M, tree=tree if tree is not None else cKDTree(scene))
+            clear[idx[~roomy]] = TIGHT_FACTOR
+    scores = np.where(alive, grasps.confidence * support * clear, 0.0)
     counts = {k: int(np.sum(removed == k)) for k in (REMOVED_CONTACT, REMOVED_COLLISION, REMOVED_NO_SUPPORT)}
     if not alive.any():
         raise GraspError(

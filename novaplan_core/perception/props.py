@@ -2,7 +2,8 @@
 
 The simulated containers are pale tints of a colour (saturation between the table's
 and the blocks'), so a block of the same colour stays separable; slot bases are
-full-saturation prop colours that no block shares in their tasks. Both are located
+full-saturation prop colours that no block shares in their tasks; a white container is white
+(the robot is white too, so only a low, prop-like region of the mask counts). All are located
 from their mask's 3D points: the footprint centre from the rim's outline
 (``cv2.minAreaRect`` of the top points in the table plane) and the opening's floor as
 a low percentile of the points seen inside it.
@@ -17,7 +18,14 @@ import numpy as np
 
 from novaplan_core.errors import PerceptionError
 from novaplan_core.perception.scene_state import mask_points_world
-from novaplan_core.perception.segmentation import HSV_RANGES, HsvBox, colour_mask, colour_of
+from novaplan_core.perception.segmentation import (
+    HSV_RANGES,
+    KNOWN_COLOURS,
+    PROP_HSV_RANGES,
+    HsvBox,
+    colour_mask,
+    colour_of,
+)
 from novaplan_core.types import Observation
 
 PASTEL_S = (85, 128)
@@ -57,8 +65,10 @@ class PerceivedReceptacle:
 
 def pastel_boxes(colour: str) -> tuple[HsvBox, ...]:
     """HSV boxes of a pale tint of ``colour``: the block colour's hues at container saturation."""
+    if colour in PROP_HSV_RANGES:
+        return PROP_HSV_RANGES[colour]
     if colour not in HSV_RANGES:
-        raise PerceptionError(f"unknown colour {colour!r}; known: {sorted(HSV_RANGES)}")
+        raise PerceptionError(f"unknown colour {colour!r}; known: {sorted(KNOWN_COLOURS)}")
     out = []
     for (h0, _, _), (h1, _, _) in HSV_RANGES[colour]:
         lo_h = max(0, h0 - 6) if colour == "red" else h0
@@ -70,12 +80,40 @@ def pastel_boxes(colour: str) -> tuple[HsvBox, ...]:
 
 def pastel_mask(rgb: np.ndarray, colour: str) -> np.ndarray:
     """(H, W) bool mask of a pale container of ``colour``."""
+    if colour in PROP_HSV_RANGES:  # an achromatic prop is its colour, not a tint of it
+        return colour_mask(rgb, colour)
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     mask = np.zeros(rgb.shape[:2], np.uint8)
     for lo, hi in pastel_boxes(colour):
         mask |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+
+
+PROP_MAX_Z_M = 0.25
+"""A prop on the table is lower than this (95th percentile of its points), metres; the arm, which may
+share an achromatic prop's colour, reaches higher."""
+
+
+def low_prop_mask(obs: Observation, mask: np.ndarray) -> np.ndarray:
+    """``mask`` reduced to its largest connected part that lies low on the table like a prop.
+
+    For a colour the robot shares (white): the arm's links form image regions that reach far above
+    the table, a cup's does not.
+
+    Args:
+        obs: the observation the (H, W) bool ``mask`` was made from (its depth locates each part).
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    best, best_area = 0, 0
+    for k in range(1, n):
+        area = int(stats[k, cv2.CC_STAT_AREA])
+        if area < MIN_PROP_PIXELS or area <= best_area:
+            continue
+        pts = mask_points_world(obs, labels == k, MIN_PROP_PIXELS)
+        if pts is not None and float(np.percentile(pts[:, 2], 95)) < PROP_MAX_Z_M:
+            best, best_area = k, area
+    return labels == best if best else np.zeros_like(mask, dtype=bool)
 
 
 HOLE_GRID_M = 0.002
@@ -121,6 +159,8 @@ def perceive_receptacle(obs: Observation, name: str) -> PerceivedReceptacle | No
         raise PerceptionError(f"{name!r} names no receptacle; expected one of {list(KINDS)}")
     colour = colour_of(name)
     mask = colour_mask(obs.rgb, colour) if kind == "slot" else pastel_mask(obs.rgb, colour)
+    if colour in PROP_HSV_RANGES:
+        mask = low_prop_mask(obs, mask)
     pts = mask_points_world(obs, mask, MIN_PROP_PIXELS)
     if pts is None:
         return None

@@ -9,6 +9,8 @@ from novaplan_core.errors import PerceptionError
 
 # OpenCV HSV: H in [0, 180), S and V in [0, 255].
 HsvBox = tuple[tuple[int, int, int], tuple[int, int, int]]
+WHITE_MAX_S = 10
+"""Most OpenCV saturation of a white pixel."""
 HSV_RANGES: dict[str, tuple[HsvBox, ...]] = {
     "red": (((0, 130, 50), (7, 255, 255)), ((172, 130, 50), (180, 255, 255))),
     "yellow": (((18, 130, 60), (34, 255, 255)),),
@@ -16,25 +18,37 @@ HSV_RANGES: dict[str, tuple[HsvBox, ...]] = {
     "blue": (((100, 130, 40), (130, 255, 255)),),
     "cyan": (((86, 130, 40), (99, 255, 255)),),
     "purple": (((131, 130, 40), (160, 255, 255)),),
+    "black": (((0, 0, 3), (180, 100, 30)),),
 }
-"""Hue/saturation/value boxes per colour name. Skin (S ~ 100) and the grey table fall outside."""
+"""Hue/saturation/value boxes per colour name: the colours of the objects ``perceive_blocks`` looks for
+(blocks, handles, parts). Skin (S ~ 100, V > 60) and the grey table fall outside. Black is the
+darkest surfaces (a drawer handle renders at V 5-20, S 28-73); the pixels beyond the table are V 0
+and have no depth; the cabinet's dark speckles (V ~ 80) stay out."""
+PROP_HSV_RANGES: dict[str, tuple[HsvBox, ...]] = {
+    "white": (((0, 0, 150), (180, WHITE_MAX_S, 255)),),
+}
+"""Colours of props that are not looked for as objects: white is also the robot's colour (its links
+render at S 0, V 220-250), so a white prop is found with its 3D context (``perception.props``). The
+white cup renders at S 0-3; the table (S ~ 19) and the cabinets (S ~ 17) stay out."""
+KNOWN_COLOURS: dict[str, tuple[HsvBox, ...]] = {**HSV_RANGES, **PROP_HSV_RANGES}
+"""Every colour name a mask can be made for."""
 
 
 def colour_of(name: str) -> str:
-    """The colour word in an object name like "blue block"."""
+    """The colour word in an object name like "blue block" or "white cup"."""
     for word in name.lower().replace("_", " ").split():
-        if word in HSV_RANGES:
+        if word in KNOWN_COLOURS:
             return word
-    raise PerceptionError(f"object name {name!r} has no known colour; known: {sorted(HSV_RANGES)}")
+    raise PerceptionError(f"object name {name!r} has no known colour; known: {sorted(KNOWN_COLOURS)}")
 
 
 def colour_mask(rgb: np.ndarray, colour: str, *, clean_px: int = 2) -> np.ndarray:
     """(H, W) bool mask of pixels of the given colour, with specks removed."""
-    if colour not in HSV_RANGES:
-        raise PerceptionError(f"unknown colour {colour!r}; known: {sorted(HSV_RANGES)}")
+    if colour not in KNOWN_COLOURS:
+        raise PerceptionError(f"unknown colour {colour!r}; known: {sorted(KNOWN_COLOURS)}")
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     mask = np.zeros(rgb.shape[:2], dtype=np.uint8)
-    for lo, hi in HSV_RANGES[colour]:
+    for lo, hi in KNOWN_COLOURS[colour]:
         mask |= cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
     if clean_px > 0:
         k = np.ones((2 * clean_px + 1, 2 * clean_px + 1), np.uint8)
