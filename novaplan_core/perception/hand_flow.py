@@ -127,6 +127,25 @@ class HandFlowResult:
     """(K,) strictly increasing detected frames in [t_start, t_end]: the execution trajectory."""
     out_of_frame: np.ndarray
     """(T,) fraction of the hand mask outside the image on checked frames, NaN elsewhere."""
+    t_rest: int = -1
+    """Grasp mode: last frame up to t_start with the hand seen and the object still at rest
+    (``rest_frame``), the frame the grasp prior is taken at; -1 when there is none."""
+    s_rest: float = float("nan")
+    """Scale that snaps the contact tip onto the object at ``t_rest`` (NaN: no object under it)."""
+
+    def rest_contact(self) -> np.ndarray | None:
+        """(3,) the contact tip snapped onto the resting object at ``t_rest``, camera frame, or None.
+
+        The estimator's scale drifts between frames (by 5-30% over the 4-5 frames from the
+        hand closing to t_start on simulated pours), and the t_start anchor snaps onto an
+        object already lifted and half covered by the hand. The grasp is chosen on the live,
+        resting object, so its prior is the same snap (``_tip_scale``) made at the frame where
+        the video's object still agrees with it: on handle grasps 1.7-2.5 cm from the bar's
+        axis (the true tips sit 2 cm from it) where the t_start scale put it 2-7 cm off.
+        """
+        if self.t_rest < 0 or not np.isfinite(self.s_rest) or not np.all(np.isfinite(self.tips_raw[self.t_rest])):
+            return None
+        return self.s_rest * self.tips_raw[self.t_rest]
 
     def drift_weight(self, t: int) -> float:
         """alpha(t): 0 before t_corr, linear on [t_corr, t_end], 1 from t_end on (NaN if uncalibrated)."""
@@ -175,6 +194,17 @@ def new_area_ratios(masks: np.ndarray, reference: int = 0, *, uncovered: bool = 
         raise CalibrationError(f"no interaction: the object mask at frame {reference % len(M)} is empty")
     diff = (ref[None] & ~M) if uncovered else (M & ~ref[None])
     return diff.sum(axis=(1, 2)) / area
+
+
+REST_NEW_AREA = 0.05
+"""The object has not moved yet while its new mask area stays below this share of the initial one."""
+
+
+def rest_frame(masks: np.ndarray, seen: np.ndarray, t_start: int) -> int | None:
+    """Last frame up to ``t_start`` at which the object has not moved yet and the hand is ``seen``, or None."""
+    ratios = new_area_ratios(masks)
+    still = [t for t in range(min(t_start, len(ratios) - 1) + 1) if ratios[t] < REST_NEW_AREA and seen[t]]
+    return max(still) if still else None
 
 
 def interaction_interval(masks: np.ndarray, epsilon: float, *, end_reference: str = "final_new") -> tuple[int, int]:
@@ -381,7 +411,15 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
     ts = np.arange(T)
     alpha = np.clip((ts - t_corr) / (t1 - t_corr), 0.0, 1.0) if t1 > t_corr else (ts >= t1).astype(np.float64)
     calibrated = s0 * raw + dts + alpha[:, None] * d_err
+    t_rest, s_rest = -1, float("nan")
+    if grasp:
+        rest = rest_frame(M, track.valid, t0)
+        if rest is not None:
+            t_rest = rest
+            s = _tip_scale(raw[rest], M[rest], D[rest], K, cfg.fingertip_radius_px)
+            s_rest = float("nan") if s is None else s
     return HandFlowResult(
+        t_rest=t_rest, s_rest=s_rest,
         valid=not reasons, rejection_reason="; ".join(reasons) or None, mode=mode, contact_finger=finger,
         t_start=t0, t_corr=t_corr, t_end=t1, s_start=s0, s_end=s1, delta_t_start=dts, d_err=d_err,
         tips_raw=raw, tips_scaled=s0 * raw, tips_calibrated=calibrated, Ts_cam_hand=poses_from_rotations(R, calibrated),

@@ -77,9 +77,14 @@ class _PairStep:
     rmse_m: float
     inliers: np.ndarray | None
     """(k,) bool over the pair's points, when a RANSAC fit ran."""
+    fit_rotation_deg: float | None = None
+    """Rotation of the contract's RANSAC-Kabsch fit when the step itself keeps none (translation only)."""
 
     @property
     def rotation_deg(self) -> float:
+        """The rotation the switch sees: the step's own, or the contract fit's for a translation-only step."""
+        if self.fit_rotation_deg is not None:
+            return self.fit_rotation_deg
         return rotation_angle_deg(self.step[:3, :3])
 
 
@@ -93,11 +98,18 @@ def _pair_step(P0: np.ndarray, P1: np.ndarray, pixel_motion: float | None, cfg: 
         # The object's pixels did not move: keep its pose rather than integrate fit noise.
         return _PairStep(np.eye(4), "static", 1.0, 0.0, None)
     if pixel_motion is not None and k < cfg.min_points_for_rotation:
-        # Too few points to fix a rotation reliably: translate by the median 3D displacement.
+        # Too few points to fix a rotation reliably: the motion translates by the median 3D
+        # displacement. The switch still sees the rotation the contract's fit gives on these
+        # >= min_visible_points points (contract section 6): this regime is where tracking
+        # collapses (a watering can tilting 40-55 deg between frames keeps 5-10 of ~200 LK
+        # points), and reporting 0 deg there would hide exactly the large rotation that
+        # eq. (switch) exists to catch. Blocks almost never get here (1 step in 20 rollouts).
         step = np.eye(4)
         step[:3, 3] = np.median(P1 - P0, axis=0)
         rmse = float(np.sqrt(np.mean(np.sum((P0 + step[:3, 3] - P1) ** 2, axis=1))))
-        return _PairStep(step, "adjacent_translation", 1.0, rmse, None)
+        fit = ransac_kabsch(P0, P1, iterations=cfg.kabsch_ransac_iterations,
+                            threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng)
+        return _PairStep(step, "adjacent_translation", 1.0, rmse, None, fit_rotation_deg=rotation_angle_deg(fit.R))
     fit = ransac_kabsch(P0, P1, iterations=cfg.kabsch_ransac_iterations,
                         threshold_m=cfg.kabsch_inlier_threshold_m, rng=rng)
     if pixel_motion is None:  # plain contract behaviour: every fitted rotation is kept

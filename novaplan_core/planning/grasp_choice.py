@@ -10,20 +10,27 @@ import numpy as np
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, GraspError, IKError
 from novaplan_core.grasping.grasp_set import GraspSet
+from novaplan_core.grasping.handle_grasp import propose_handle_grasps
 from novaplan_core.grasping.proposer import AntipodalGraspProposer
 from novaplan_core.grasping.selection import GraspSelection, select_grasp
 from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
+from novaplan_core.perception.can import is_can
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
+from novaplan_core.planning.grounding import GRIPPER_OPEN
 from novaplan_core.robot.ik import solve_ik
 from novaplan_core.robot.kinematics import Fr3Kinematics
+from novaplan_core.robot.trajectory import plan_joint_trajectory
 from novaplan_core.types import Observation
 
 SCENE_RADIUS_M = 0.25
 """Scene points farther than this from the object cannot touch the gripper; they are skipped, metres."""
 REACH_TRIES = 12
-"""Ranked candidates tried for reachability before giving up."""
+"""Ranked candidates tried for reachability before giving up (per source when handle grasps are offered)."""
+STROKE_MARGIN_M = 0.005
+"""A can's body grasp this close to the stroke is not tried: the camera sees the front half of a
+round body, so the cloud's width across it (8.3-8.5 cm) falls short of the true one (9 cm), metres."""
 
 _HALF_TURN = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -56,10 +63,44 @@ def _wrist_friendly(T: np.ndarray, x_ref: np.ndarray | None) -> np.ndarray:
     return T
 
 
+def _path_reachable(kin: Fr3Kinematics, T: np.ndarray, lift: np.ndarray, q0: np.ndarray,
+                    cfg: NovaPlanConfig) -> np.ndarray | None:
+    """``T`` or its half turn about the approach, whichever the arm reaches from ``q0`` without a wrist flip.
+
+    A side approach to a handle is far from the start pose; the planner refuses a path on which a
+    joint jumps more than 0.5 rad between samples, so the approach itself is planned here.
+    """
+    for T_try in (T, T @ _HALF_TURN):
+        try:
+            plan_joint_trajectory(kin, np.array([T_try @ lift, T_try]), np.full(2, GRIPPER_OPEN), q0, cfg.motion)
+        except IKError:
+            continue
+        return T_try
+    return None
+
+
+def _try_order(sel: GraspSelection, handle_count: int, widths: np.ndarray, stroke_limit: float | None) -> list[int]:
+    """Candidate indices to try for reachability, best first.
+
+    Without handle candidates (``handle_count`` = 0): the top ``REACH_TRIES`` by S_total. With them
+    (the first ``handle_count`` of the set), the surviving handle grasps come first: the human held the
+    object there, and a body grasp near the stroke limit (``stroke_limit``) is dropped.
+    """
+    ranked = np.argsort(-sel.scores)
+    ranked = ranked[sel.scores[ranked] > 0]
+    if handle_count == 0:
+        return ranked[:REACH_TRIES].tolist()
+    handle = ranked[ranked < handle_count]
+    other = ranked[ranked >= handle_count]
+    if stroke_limit is not None:
+        other = other[widths[other] <= stroke_limit]
+    return [*handle[:REACH_TRIES].tolist(), *other[:REACH_TRIES].tolist()]
+
+
 def choose_grasp(
     obs: Observation, obj: PerceivedObject, cfg: NovaPlanConfig, kin: Fr3Kinematics, *,
     x_ref: np.ndarray | None = None, contact_points: np.ndarray | None = None, seed: int = 0,
-    proposer: Any = None,
+    proposer: Any = None, extra_candidates: GraspSet | None = None,
 ) -> GraspChoice:
     """Best reachable grasp: N candidates -> hand contact, collision and support filters -> IK check.
 
@@ -70,30 +111,42 @@ def choose_grasp(
         kin: arm kinematics for the reachability check.
         x_ref: preferred closing axis (keeps the wrist mid-range).
         contact_points: (K, 3) human fingertip contacts, world frame (hand flow), or None.
-        seed: sampling seed (the built-in proposer).
+        seed: sampling seed (the built-in proposer and the handle fit).
         proposer: any grasp proposer with ``propose(points, num_candidates=...)`` (e.g. the
             GraspGen client); default the built-in antipodal sampler.
+        extra_candidates: grasps of a task-specific source tried ahead of the proposer's when they
+            survive the filters. None: for a watering can with contact points, the grasps across
+            the handle bar the contacts hold (``grasping.handle_grasp``); otherwise none.
     """
     if proposer is None:
         cands = AntipodalGraspProposer.from_config(cfg.grasp).propose(
             obj.points, num_candidates=cfg.grasp.num_candidates, rng=seed)
     else:
         cands = proposer.propose(obj.points, num_candidates=cfg.grasp.num_candidates)
+    can = is_can(obj.name)
+    if extra_candidates is None and can and contact_points is not None:
+        _, extra_candidates = propose_handle_grasps(obj.points, contact_points, cfg.grasp, rng=seed)
+    handle_count = 0 if extra_candidates is None else len(extra_candidates)
+    if handle_count:
+        cands = GraspSet.concatenate([extra_candidates, cands])
     scene = scene_points_without(obs, obj)
     sel = select_grasp(cands, obj.points, scene, cfg.grasp, contact_points=contact_points)
-    order = np.argsort(-sel.scores)
+    stroke_limit = cfg.grasp.max_opening_m - STROKE_MARGIN_M if can else None
     lift = np.eye(4)
     lift[2, 3] = -cfg.motion.pregrasp_height_m
-    for idx in order[:REACH_TRIES]:
-        if sel.scores[idx] <= 0:
-            break
+    for idx in _try_order(sel, handle_count, cands.widths_m, stroke_limit):
         g = cands.grasp(int(idx))
         T = _wrist_friendly(g.T_world_tcp, x_ref)
-        try:
-            q = solve_ik(kin, T @ lift, obs.q, cfg.motion)  # pre-grasp, back along the approach
-            solve_ik(kin, T, q, cfg.motion)
-        except IKError:
-            continue
+        if idx < handle_count:
+            T = _path_reachable(kin, T, lift, obs.q, cfg)
+            if T is None:
+                continue
+        else:
+            try:
+                q = solve_ik(kin, T @ lift, obs.q, cfg.motion)  # pre-grasp, back along the approach
+                solve_ik(kin, T, q, cfg.motion)
+            except IKError:
+                continue
         return GraspChoice(
             grasp=Grasp(T_world_tcp=T, width_m=g.width_m, confidence=float(sel.scores[idx])),
             candidates=cands, selection=sel, method="hand_guided" if contact_points is not None else "proposer",
@@ -106,7 +159,7 @@ def choose_grasp(
         return GraspChoice(grasp=g, candidates=cands, selection=sel, method="top_down_fallback")
     raise GraspError(
         f"none of the top {REACH_TRIES} of {len(cands)} grasp candidates is reachable "
-        f"(filters: {sel.counts})"
+        f"({handle_count} on a handle; filters: {sel.counts})"
     )
 
 
