@@ -628,7 +628,8 @@ def test_offline_structure_and_ordered_proposals(scene):
     planner = OfflinePlanner(GOAL)
     assert isinstance(planner, Planner)
     ts = planner.structure(obs)
-    assert ts.mode == "strategic" and ts.horizon == 3 and len(ts.ordering_dependencies) == 2
+    # ordered, but one admissible placement per step: greedy (strategic search has nothing to choose)
+    assert ts.mode == "greedy" and ts.horizon == 3 and len(ts.ordering_dependencies) == 2 and not ts.is_coupled
     ps = planner.propose(obs, 2, [], None, 3)
     assert [(p.track_object, p.target_object) for p in ps.proposals] == [("blue block", "red block")] * 2
     assert len({p.action for p in ps.proposals}) == 2  # two ways of doing the one allowed placement

@@ -19,6 +19,7 @@ from novaplan_core.sim.flaws import FlawRates
 from novaplan_core.sim.hand import FINGERTIP_IDS
 from novaplan_core.sim.props import (
     PART_GRASP_FACE,
+    PART_HEIGHT,
     Container,
     DrawerUnit,
     FmbBase,
@@ -153,7 +154,7 @@ def test_props_settle_stably_for_1s(task):
             layout["block_red"] = np.array([p.xy[0], p.xy[1] + 0.05, p.floor_z + HALF + 0.002])
         if isinstance(p, FmbBase):
             sx, sy = p.socket_xy("u")
-            layout["u_purple"] = np.array([p.xy[0] + sx, p.xy[1] + sy, p.socket_bottom_z + 0.0175 + 0.002, 1, 0, 0, 0])
+            layout["u_purple"] = np.array([p.xy[0] + sx, p.xy[1] + sy, p.socket_bottom_z + PART_HEIGHT / 2 + 0.002, 1, 0, 0, 0])
             sx, sy = p.socket_xy("block")
             layout["block_red"] = np.array([p.xy[0] + sx, p.xy[1] + sy, p.socket_bottom_z + HALF + 0.002])
     if task == "water_plant":
@@ -429,7 +430,7 @@ def test_tight_container_and_fmb_socket_seat_the_object(tabletop, fmb):
     sx, sy = base.socket_xy("u")
     last = np.asarray(r.sidecar["object_poses_world"]["u_purple"][-1])
     assert np.linalg.norm(last[:2] - (np.array(base.xy) + [sx, sy])) < base.clearance
-    assert last[2] == pytest.approx(base.socket_bottom_z + 0.0175, abs=1e-3)
+    assert last[2] == pytest.approx(base.socket_bottom_z + PART_HEIGHT / 2, abs=1e-3)
 
 
 # ------------------------------------------------------------------ first-last-frame
@@ -445,7 +446,7 @@ def _settled(bench: Bench, layout: dict, openings=None) -> mujoco.MjData:
 def test_first_last_frame_carries_pokes_and_slides_to_the_target(fmb, drawers):
     base = next(p for p in fmb.scene.props.values() if isinstance(p, FmbBase))
     sx, sy = base.socket_xy("u")
-    seat = np.array([base.xy[0] + sx, base.xy[1] + sy, base.socket_bottom_z + 0.0175, 1, 0, 0, 0])
+    seat = np.array([base.xy[0] + sx, base.xy[1] + sy, base.socket_bottom_z + PART_HEIGHT / 2, 1, 0, 0, 0])
     blue = np.array([0.64, 0.24, HALF])
     target = _settled(fmb, {"u_purple": seat, "block_blue": blue})
     # the U sits on the board 3 cm beside its socket (the paper's FMB recovery case)

@@ -50,7 +50,8 @@ def scene_body(name: str) -> str:
     return f"{'cup' if kind == 'container' else kind}_{colour_of(name)}"
 
 
-_BODY_KINDS = (("drawer", "drawer"), ("can", "can"), ("u", "u"), ("bar", "bar"), ("arch", "arch"))
+_BODY_KINDS = (("drawer", "drawer"), ("can", "can"), ("board", "fmb_base"), ("u", "u"), ("bar", "bar"),
+               ("arch", "arch"))
 """Name word -> body kind of the simulated cell (``sim.props`` names bodies ``<kind>_<colour>``)."""
 
 

@@ -45,6 +45,11 @@ def _check_more(decision: Decision) -> None:
 class CandidateStage(LoopBase):
     """``_imagine`` / ``_publish_candidates`` / ``_choose`` / ``_rescore`` of ``EpisodeRunner``."""
 
+    def _refined(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, obs: Observation) -> Score:
+        """The planner's task-specific refinement of a rubric score (``OfflinePlanner.refine``), if it has one."""
+        refine = getattr(self.planner, "refine", None)
+        return refine(score, rollout, analysis, obs) if callable(refine) else score
+
     def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int, count: int | None = None,
                  first_id: int = 0) -> _Candidates:
         """Generate ``count`` (default L) candidates (``rollout_pool``: several at once if allowed), scoring
@@ -70,7 +75,7 @@ class CandidateStage(LoopBase):
                 analyses[i] = analyze_rollout(r, obs, self.cfg)
             except NovaPlanError as exc:
                 err = str(exc)
-            scores[i] = score_rollout(r, analyses[i], obs, blocks, error=err)
+            scores[i] = self._refined(score_rollout(r, analyses[i], obs, blocks, error=err), r, analyses[i], obs)
             score_s += time.perf_counter() - t
 
         batch = generate_rollouts(
@@ -171,7 +176,8 @@ class CandidateStage(LoopBase):
             tile = grid_image([a.flow_image if a is not None else r.frames[0]], [r.frames[-1]], [r.rollout_id])
             new = self.planner.rank(tile, [RankCandidate(0, proposal, r, a, obs, error=err)])[0]
         else:
-            new = score_rollout(r, cands.analyses[k], obs, perceive_blocks(obs), error=err)
+            new = self._refined(score_rollout(r, cands.analyses[k], obs, perceive_blocks(obs), error=err), r,
+                                cands.analyses[k], obs)
         old = cands.scores[k]
         cands.scores[k] = dataclasses.replace(new, rollout_id=r.rollout_id)
         self.log.event("rescored", step, rollout_id=r.rollout_id, before=old.__dict__, after=cands.scores[k].__dict__)

@@ -28,9 +28,10 @@ from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks, perceive_object
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.planning.annotate import draw_contact_star
+from novaplan_core.planning.assembly_plan import AssemblyPlan
+from novaplan_core.planning.drawer_plan import DrawerPlan, search_target
 from novaplan_core.planning.placement_rules import (
     Placement,
-    drawer_action,
     drawer_goal,
     is_inside,
     placement_action,
@@ -67,7 +68,7 @@ from novaplan_core.planning.prompts import (
 )
 from novaplan_core.planning.rule_planner import RulePlanner, action_text, stack_height
 from novaplan_core.planning.scorer import score_rollout
-from novaplan_core.planning.verification import Verdict, verify_step
+from novaplan_core.planning.verification import VERIFY_TOP_TOLERANCE_M, Verdict, verify_step
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 PROPOSAL_RETRIES = 1
@@ -274,8 +275,12 @@ class OfflinePlanner:
         """The watering can to pour with, when the goal is watering."""
         self.drawers = [] if self.receptacle_goal or self.can else drawer_goal(self.goal)
         """Drawers to pull open, in order, when the goal is about drawers."""
+        self.drawer_plan = DrawerPlan(tuple(self.drawers), search_target(self.goal) if self.drawers else None)
+        """The drawers' plan: open them all, or search them for the block the goal names (``drawer_plan``)."""
+        self.assembly = AssemblyPlan.from_goal(self.goal, self.cfg.min_horizon, self.cfg.max_horizon)
+        """The FMB assembly steps and orderings, when the goal assembles parts on a board."""
         self.order: list[str] = []
-        if not self.receptacle_goal and not self.drawers and not self.can:
+        if not self.receptacle_goal and not self.drawers and not self.can and self.assembly is None:
             self.rules = RulePlanner(self.goal)
             self.order = list(self.rules.order)
 
@@ -304,35 +309,14 @@ class OfflinePlanner:
                                 "reasoning": "water the plant, then put the can back upright"}]}
         return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=[])
 
-    def _drawers_pending(self, history: Sequence[Proposal]) -> tuple[list[str], list[str]]:
-        """(opened, still closed) drawers: a drawer counts as open once a step pulling it was verified."""
-        opened = {p.track_object for p in history}
-        done = [d for d in self.drawers if d in opened]
-        return done, [d for d in self.drawers if d not in opened]
-
-    def _drawer_structure(self, history: Sequence[Proposal]) -> TaskStructure:
-        done, pending = self._drawers_pending(history)
-        horizon = clamp_horizon(len(pending), self.cfg.min_horizon, self.cfg.max_horizon)
-        return TaskStructure(
-            subtasks=tuple(Subtask(i, f"pull the {d} open", d) for i, d in enumerate(pending)),
-            completed=tuple(f"pull the {d} open" for d in done), pending=tuple(f"pull the {d} open" for d in pending),
-            ordering_dependencies=(), is_coupled=False, plan_in_advance_allowed=True, horizon=horizon,
-            reasoning=f"{len(done)} of {len(self.drawers)} drawers opened", coupling_reason="independent drawers")
+    def _drawer_structure(self, obs: Observation, history: Sequence[Proposal]) -> TaskStructure:
+        """Drawers left to open; for a search goal, the conditional search seen from ``obs`` (``drawer_plan``)."""
+        return self.drawer_plan.structure(obs, history, self.cfg)
 
     def _drawer_propose(self, obs: Observation, n: int, history: Sequence[Proposal],
                         constraint_context: ConstraintContext | None) -> ProposalSet:
-        done, pending = self._drawers_pending(history)
-        if not pending:
-            reply = {"phase": "finishing", "dependency_analysis": "every drawer is open", "valid_objects": [],
-                     "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "all open"}]}
-            return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=done)
-        d = pending[0]
-        if int(colour_mask(obs.rgb, colour_of(d)).sum()) < 40:
-            raise PerceptionError(f"cannot see the handle of the {d}")
-        reply = {"phase": "approaching", "dependency_analysis": "no ordering is needed", "valid_objects": [d],
-                 "proposals": [{"action": drawer_action(d), "track_object": d,
-                                "reasoning": f"{len(done)} of {len(self.drawers)} drawers open; next the {d}"}]}
-        return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=done)
+        """The next drawer to open, or (a search whose block is in view) the block into its receptacle."""
+        return self.drawer_plan.propose(obs, n, history, constraint_context)
 
     def _receptacle_structure(self, obs: Observation) -> TaskStructure:
         done, pending, _ = self._receptacle_state(obs)
@@ -372,10 +356,12 @@ class OfflinePlanner:
         return list(zip(self.order[1:], self.order[:-1]))
 
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
+        if self.assembly is not None:
+            return self.assembly.structure(obs)
         if self.receptacle_goal:
             return self._receptacle_structure(obs)
         if self.drawers:
-            return self._drawer_structure(history)
+            return self._drawer_structure(obs, history)
         if self.can:
             watered = any(p.track_object == self.can for p in history)
             todo_pour = () if watered else (f"water the plant with the {self.can}",)
@@ -398,11 +384,13 @@ class OfflinePlanner:
         return TaskStructure(
             subtasks=tuple(Subtask(i, d, _block(lo)) for i, (d, (_, lo)) in enumerate(zip(pending, todo))),
             completed=tuple(names[:done]), pending=tuple(pending), ordering_dependencies=deps,
-            is_coupled=bool(deps), plan_in_advance_allowed=not missing, horizon=horizon,
+            # The goal names the whole order, so each step has one admissible placement: looking ahead
+            # cannot change what to do now, and the greedy step is the strategic plan's first action.
+            is_coupled=False, plan_in_advance_allowed=not missing, horizon=horizon,
             reasoning=f"{done} of {len(names)} placements are seen done"
                       + (f"; cannot see the {', '.join(missing)} block(s)" if missing else ""),
-            coupling_reason="each block must be in place before the one that goes on it" if deps
-            else "at most one placement is left",
+            coupling_reason="the goal fixes the order (each block goes in place before the one on it), so no "
+                            "choice now limits a later step" if deps else "at most one placement is left",
         )
 
     def goal_orderings(self, done: int) -> ConstraintContext:
@@ -426,6 +414,8 @@ class OfflinePlanner:
         """
         if isinstance(remaining_horizon, bool) or not isinstance(remaining_horizon, int) or remaining_horizon < 1:
             raise ConfigError(f"remaining_horizon must be an int >= 1, got {remaining_horizon!r}")
+        if self.assembly is not None:
+            return self.assembly.propose(obs, n, history, constraint_context, VARIANTS)
         if self.receptacle_goal:
             return self._receptacle_propose(obs, n, history, constraint_context)
         if self.drawers:
@@ -473,9 +463,19 @@ class OfflinePlanner:
                 raise ConfigError(f"candidate {c.candidate_id}: the offline ranker needs its rollout and start "
                                   "observation, got " + ("no rollout" if c.rollout is None else "no start"))
             scene = scenes.setdefault(id(c.start), perceive_blocks(c.start))
-            s = score_rollout(c.rollout, c.analysis, c.start, scene, error=c.error)
+            s = self.refine(score_rollout(c.rollout, c.analysis, c.start, scene, error=c.error), c.rollout,
+                            c.analysis, c.start)
             out.append(dataclasses.replace(s, rollout_id=c.candidate_id))
         return out
+
+    def refine(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, start: Observation) -> Score:
+        """The rubric's score with the task's own result check where the rubric has none (an FMB socket).
+
+        The loop scores each rollout as it arrives with the rubric and then asks this.
+        """
+        if self.assembly is None or analysis is None:
+            return score
+        return self.assembly.rescore(score, rollout.proposal, start, rollout.frames[-1], analysis.depth_metric[-1])
 
     def verify(self, start: Observation, current: Observation, target: StepTarget, proposal: Proposal) -> Verdict:
         """The geometric critic: the tracked object's observed position against the planned last frame.
@@ -485,7 +485,8 @@ class OfflinePlanner:
         """
         if target.analysis is None:
             raise ConfigError("the offline critic compares 3D positions and needs target.analysis, got None")
-        return verify_step(current, proposal, target.analysis, start)
+        verdict = verify_step(current, proposal, target.analysis, start)
+        return verdict if self.assembly is None else self.assembly.verify(current, proposal, verdict)
 
     def _target_position(self, current: Observation, target: StepTarget) -> np.ndarray | None:
         if target.analysis is None:
@@ -503,6 +504,12 @@ class OfflinePlanner:
         Raises:
             ConfigError: ``target.analysis`` is missing.
         """
+        why = self.assembly.regrasp_reason(current, proposal) if self.assembly is not None else None
+        if why is not None:
+            return RecoveryPlan("grasp", proposal.action, f"the {proposal.track_object} is not in place", why)
+        if proposal.track_object in self.drawers:  # a drawer only slides: pull it again by its handle
+            return RecoveryPlan("grasp", proposal.action, f"the {proposal.track_object} is not as far open as "
+                                "planned", "a drawer moves along its slide only; no push helps, pull it again")
         want = self._target_position(current, target)
         obj = proposal.track_object
         got = perceive_object(current, obj, colour_of(obj))
@@ -514,6 +521,14 @@ class OfflinePlanner:
         dxy, dz = float(np.linalg.norm(err[:2])), float(err[2])
         summary = (f"the {obj} is {dxy * 100:.1f} cm from its planned place and {abs(dz) * 100:.1f} cm "
                    f"{'below' if dz > 0 else 'above'} it")
+        analysis = target.analysis
+        top = (analysis.object_top_z(len(analysis.masks) - 1, current.T_world_cam, current.intrinsics)
+               if analysis is not None else None)
+        if top is not None and got.top_z - top > VERIFY_TOP_TOLERANCE_M:
+            # tilted on a rim or jammed: a sideways push cannot level it; lift it and set it in again
+            return RecoveryPlan("grasp", proposal.action, summary + f"; its top stands {(got.top_z - top) * 100:.1f} "
+                                "cm higher than planned", "it is tilted or jammed, not just off its place: a "
+                                "sideways push cannot level it, re-grasp it and set it in again")
         if abs(dz) > NUDGE_Z_TOL_M or dxy > NUDGE_MAX_M:
             why = ("it is not at the planned height (fell or tipped)" if abs(dz) > NUDGE_Z_TOL_M
                    else f"it is more than {NUDGE_MAX_M * 100:.0f} cm away")

@@ -124,6 +124,9 @@ POUR_MISS_M = (0.12, 0.18)
 """A wrong_placement pour aims this far from the pot, metres (outside its rim)."""
 SET_BACK_NOISE_CLIP_M = 0.008
 """The poured can is set back within this of where it stood (x and y), metres."""
+U_ARMS_Y_M = 0.01
+"""Centre of a U part's two arm tops along its own y, body frame, metres (``PART_BOXES['u']``): where a bar
+laid across the U is centred."""
 _SYMMETRY_DEG: dict[str, tuple[float, ...]] = {
     "block": (0.0, 90.0, 180.0, 270.0), "bar": (0.0, 180.0), "arch": (0.0, 180.0), "u": (0.0,),
 }
@@ -277,6 +280,12 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
             cabinet = mujoco.mj_name2id(q.model, mujoco.mjtObj.mjOBJ_BODY, unit.cabinet)
             xy = q.data.xpos[cabinet][:2].copy()
         yaw = yaw0 + rng.normal(0.0, np.radians(3.0))
+    elif kind == "u" and q.scene.object_kinds[name] == "bar":
+        # across the U's two arms: centred on their tops, the bar's long axis along the U's base
+        xy = (T_t[:3, :3] @ np.array([0.0, U_ARMS_Y_M, 0.0]) + T_t[:3, 3])[:2]
+        yt = yaw_of(T_t[:3, :3])
+        yaw = yaw0 + wrap(min((yt + k * np.pi for k in range(2)), key=lambda a: abs(wrap(a - yaw0))) - yaw0)
+        yaw += rng.normal(0.0, np.radians(1.5))
     elif kind in ("block", "u", "bar", "arch", "can", "slot", "fmb_base", "pot"):
         yaw = yaw0 + rng.normal(0.0, np.radians(3.0))
     R = rot([0, 0, 1], yaw)
@@ -466,13 +475,25 @@ def script_pour(ctx: Ctx, can: str, pot: str) -> Motion:
     return Motion(can, {can: np.stack([pose7(t) for t in track])}, {}, Ts, grips, vis, fr, info=info)
 
 
-def poke_contact(q: SceneQuery, name: str, T_obj: np.ndarray, u: np.ndarray, scale: float
-                 ) -> tuple[np.ndarray, float]:
-    """Surface point where a finger pushing along ``u`` touches the object, and the support height under it."""
+def poke_contact(q: SceneQuery, name: str, T_obj: np.ndarray, u: np.ndarray, scale: float,
+                 through_xy: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Surface point where a finger pushing along ``u`` touches the object, and the support height under it.
+
+    With ``through_xy`` (the world point the contact star marks) the push line passes through it:
+    the finger meets the face where the star is, off the centre line if the star is; without it the
+    first face hit by rays near the centre line.
+    """
     support = q.rest_z(name, T_obj[:2, 3], T_obj[:3, :3]) + float((q.corners_local(name) @ T_obj[:3, :3].T)[:, 2].min())
     height = float(np.ptp((q.corners_local(name) @ T_obj[:3, :3].T)[:, 2]))
     z = support + max(TIP_RADIUS_M * scale + POKE_TIP_CLEARANCE_M, POKE_HEIGHT_FRACTION * height)
     side = np.cross([0.0, 0.0, 1.0], u)
+    if through_xy is not None:
+        lateral = float((np.append(np.asarray(through_xy, float)[:2] - T_obj[:2, 3], 0.0)) @ side)
+        for off in (lateral, 0.5 * lateral):  # the star's line; halfway in if it grazes the edge
+            o = np.array([T_obj[0, 3], T_obj[1, 3], z]) - u * 0.4 + side * off
+            dist = q.ray_to_object(name, T_obj, o, u)
+            if np.isfinite(dist):
+                return o + u * dist, support
     best = None
     # parallel rays 1 cm apart: the one that hits first finds the face the finger meets
     for off in (0.0, -0.01, 0.01, -0.02, 0.02):
@@ -486,12 +507,13 @@ def poke_contact(q: SceneQuery, name: str, T_obj: np.ndarray, u: np.ndarray, sca
 
 
 def script_poke(ctx: Ctx, name: str, u_xy, distance: float, finger: str,
-                T_goal: np.ndarray | None = None) -> Motion:
+                T_goal: np.ndarray | None = None, through_xy: np.ndarray | None = None) -> Motion:
     """Push ``name`` in a straight line along ``u_xy`` by ``distance`` with one fingertip.
 
-    The fingertip touches the object's side facing away from the push, stays on that point
-    while pushing (the object slides on its support; with ``T_goal`` it also turns toward the goal
-    orientation) and retreats. The other fingers are curled.
+    The fingertip touches the object's side facing away from the push (on the line through
+    ``through_xy``, the contact star's world point, when given), stays on that point while pushing
+    (the object slides on its support; with ``T_goal`` it also turns toward the goal orientation)
+    and retreats. The other fingers are curled.
     """
     q, rng, T = ctx.q, ctx.rng, ctx.T
     u = np.append(np.asarray(u_xy, float), 0.0)
@@ -508,7 +530,7 @@ def script_poke(ctx: Ctx, name: str, u_xy, distance: float, finger: str,
     if ctx.flaw is not None and ctx.flaw in ("incomplete", "wrong_direction", "wrong_placement"):
         T_goal = None
         R1 = T0[:3, :3]
-    contact, support = poke_contact(q, name, T0, u, ctx.scale)
+    contact, support = poke_contact(q, name, T0, u, ctx.scale, through_xy=through_xy)
     tip_w = contact - u * TIP_RADIUS_M * ctx.scale
     f = T / 41.0
     n_push = int(np.clip(round(distance / (POKE_SPEED_M / f)), POKE_PUSH_FRAMES[0] * f, POKE_PUSH_FRAMES[1] * f))

@@ -41,7 +41,7 @@ colour masks of ``perception.segmentation``."""
 CABINET_RGB = (0.80, 0.81, 0.86)
 """Cabinet and drawer-box colour of a drawer unit: a cool light grey (saturation 0.07, no colour mask matches)."""
 DARK_RGB = (0.20, 0.22, 0.25)
-"""Spout and handle of the watering can: dark grey."""
+"""Spout and rose of the watering can: dark grey."""
 SOIL_RGB = (0.22, 0.15, 0.10)
 """Potting soil: dark brown (value 0.22, far darker than skin)."""
 LEAF_RGB = (0.35, 0.50, 0.28)
@@ -269,7 +269,8 @@ class DrawerUnit:
     """Drawer front panel thickness, metres."""
     HANDLE_STANDOFF: ClassVar[float] = 0.04
     """Gap between the front panel and the handle bar, metres: room for fingers, or for a gripper
-    finger (pad and link, 36-48 mm from a 60 mm-open gripper's centre) beside the bar."""
+    finger beside the bar. A fully open (85 mm) jaw centred on the bar would reach 60 mm back, past
+    the front; it straddles the bar >= 12 mm off-centre instead (``grasping.proposer``)."""
     HANDLE_HALF: ClassVar[tuple[float, float, float]] = (0.01, 0.06, 0.01)
     """Half extents of the handle bar (along the axis, across, vertical), metres: 20 mm thick."""
     HANDLE_BELOW_TOP: ClassVar[float] = 0.03
@@ -392,8 +393,9 @@ class SlotBase:
         b.add_site(name=f"{self.name}_slot", pos=[0, 0, zb], group=5)
 
 
-PART_HEIGHT = 0.035
-"""Height of the flat FMB parts (U and bar), metres."""
+PART_HEIGHT = 0.06
+"""Height of the flat FMB parts (U and bar), metres. A seated part stands 45 mm out of its 15 mm socket,
+so a side grasp's finger tips (20 mm below the TCP) stay clear of the board while inserting it."""
 PART_BOXES: dict[str, tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]] = {
     "bar": (((0.0, 0.0, 0.0), (0.05, 0.015, PART_HEIGHT / 2)),),
     "u": (
@@ -555,7 +557,8 @@ class WateringCan:
     movable: ClassVar[bool] = True
     """On a free joint: the hand can carry it."""
     color: str = "cyan"
-    """Body colour name (PROP_COLORS); handle and spout are dark grey."""
+    """Body colour name (PROP_COLORS), handle included (one-piece plastic, so a colour mask holds the
+    handle a grasp needs: ``perception.can``); the spout and its rose are dark grey."""
     xy: tuple[float, float] = (0.45, 0.0)
     """Centre of the base on the table, world frame, metres."""
     yaw_deg: float = 0.0
@@ -594,11 +597,11 @@ class WateringCan:
                    material=mat, mass=0.22, **kw)
         z0, z1 = self.HANDLE_Z
         b.add_geom(name=f"{self.name}_handle", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[self.HANDLE_RADIUS, 0, 0],
-                   fromto=[self.HANDLE_X, 0, z0, self.HANDLE_X, 0, z1], material=dmat, mass=0.02, **kw)
+                   fromto=[self.HANDLE_X, 0, z0, self.HANDLE_X, 0, z1], material=mat, mass=0.02, **kw)
         for i, z in enumerate((z0, z1)):
             half = (-self.RADIUS - self.HANDLE_X) / 2 + 0.004
             b.add_geom(name=f"{self.name}_strut{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[half, 0.007, 0.007],
-                       pos=[self.HANDLE_X + half - 0.004, 0, z], material=dmat, mass=0.01, **kw)
+                       pos=[self.HANDLE_X + half - 0.004, 0, z], material=mat, mass=0.01, **kw)
         b.add_geom(name=f"{self.name}_spout", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.008, 0, 0],
                    fromto=[*self.SPOUT_BASE, *self.SPOUT_TIP], material=dmat, mass=0.015, **kw)
         b.add_geom(name=f"{self.name}_rose", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.014, 0.006, 0],
