@@ -23,6 +23,11 @@ NEW_OBJECT_MIN_AREA_M2 = 4e-4
 320x240), square metres at the tracked object's depth, that no first-frame object of its hue nor the
 tracked object explains, is an object that appeared from nowhere."""
 
+REVEAL_MARGIN_PX = 15
+"""A new coloured region within this many pixels of the area the tracked object swept (the hull of its
+first- and last-frame masks) was uncovered by the motion (a drawer's contents), not created."""
+OCCLUDER_STEP_M = 0.01
+"""A surface this much nearer than the object's median depth hides its outline there, metres."""
 NEW_OBJECT_HUE_TOL = 12
 """New coloured pixels beside a first-frame region whose hue is within this (OpenCV units, 0-180) are
 that object uncovered or moved, not a new one."""
@@ -137,20 +142,32 @@ def hand_contact_share(frames: np.ndarray, masks: np.ndarray, idx: np.ndarray, p
     return (touching / judged if judged else 1.0), judged
 
 
-def appeared_objects(first: np.ndarray, last: np.ndarray, tracked_last: np.ndarray, px_per_m: float) -> list[float]:
+def appeared_objects(first: np.ndarray, last: np.ndarray, tracked_last: np.ndarray, px_per_m: float,
+                     tracked_first: np.ndarray | None = None) -> list[float]:
     """Areas (square metres) of the coloured regions of ``last`` that no coloured region of ``first`` explains.
 
     New coloured pixels next to a first-frame region of the same hue (or to the tracked
-    object) are that object, moved or uncovered; the rest appeared from nowhere.
+    object) are that object, moved or uncovered; so are those inside the area the tracked object
+    swept (``tracked_first`` given: what an opened drawer reveals); the rest appeared from nowhere.
 
     Args:
         first, last: (H, W, 3) uint8 RGB frames.
         tracked_last: (H, W) bool mask of the tracked object in ``last``.
         px_per_m: image scale at the tracked object's depth, pixels per metre.
+        tracked_first: (H, W) bool mask of the tracked object in ``first``, or None.
     """
     _check_scale(px_per_m)
     if first.shape != last.shape or tracked_last.shape != last.shape[:2]:
         raise ConfigError(f"frames {first.shape}, {last.shape} and mask {tracked_last.shape} do not match")
+    if tracked_first is not None:
+        if tracked_first.shape != tracked_last.shape:
+            raise ConfigError(f"masks {tracked_first.shape} and {tracked_last.shape} do not match")
+        pts = cv2.findNonZero((tracked_first | tracked_last).astype(np.uint8))
+        if pts is not None:
+            swept = np.zeros(last.shape[:2], np.uint8)
+            cv2.fillConvexPoly(swept, cv2.convexHull(pts), 1)
+            swept = cv2.dilate(swept, np.ones((2 * REVEAL_MARGIN_PX + 1,) * 2, np.uint8)) > 0
+            tracked_last = tracked_last | (swept & saturated_mask(last))
     grow = np.ones((5, 5), np.uint8)
     sat0 = saturated_mask(first)
     known = sat0 | tracked_last
@@ -175,6 +192,22 @@ def appeared_objects(first: np.ndarray, last: np.ndarray, tracked_last: np.ndarr
             continue
         out.append(area)
     return out
+
+
+def occluded_share(mask: np.ndarray, depth: np.ndarray) -> float:
+    """Share of an object's outline (a 2-px ring around ``mask``) where a nearer surface hides it.
+
+    Args:
+        mask: (H, W) bool object mask.
+        depth: (H, W) metric depth of the same frame, metres (0 or non-finite where unknown).
+    """
+    ring = (cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0) & ~mask
+    d = depth[mask]
+    d = d[np.isfinite(d) & (d > 0)]
+    if not ring.any() or not len(d):
+        return 0.0
+    near = ring & np.isfinite(depth) & (depth > 0) & (depth < float(np.median(d)) - OCCLUDER_STEP_M)
+    return float(near.sum() / ring.sum())
 
 
 def hand_cut_frames(frames: np.ndarray) -> int:

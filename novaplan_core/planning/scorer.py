@@ -19,8 +19,6 @@ colour masks), its calibrated depth and the perceived live scene.
 
 from __future__ import annotations
 
-import re
-
 import cv2
 import numpy as np
 
@@ -34,6 +32,7 @@ from novaplan_core.perception.rollout_checks import (
     appeared_objects,
     hand_contact_share,
     hand_cut_frames,
+    occluded_share,
     visible_share,
 )
 from novaplan_core.perception.scene_state import PerceivedObject
@@ -99,11 +98,6 @@ covering the object's camera-facing side leaves <= 0.39."""
 RECEPTACLE_SURFACE_HEIGHT = 0.7
 """A block resting in a container or slot shows its visible surface this many block heights above the
 floor (the walls hide its lower part; on a block or the table it is about half)."""
-
-
-def _round_trip(proposal: Proposal) -> bool:
-    """The action brings the object back near where it started (pouring with a can)."""
-    return bool(re.search(r"\b(pour|water|tilt)", proposal.action.lower())) and proposal.target_object is None
 
 
 def intended_destination(proposal: Proposal, scene: dict[str, PerceivedObject],
@@ -239,10 +233,11 @@ def score_rollout(
     known = np.flatnonzero(np.isfinite(path_all).all(axis=1))
     path = path_all[known]
     moved = float(np.linalg.norm(path[-1] - path[0]))
-    if _round_trip(rollout.proposal):  # a pour lifts the can and sets it back: how far it went counts
-        finite = path[np.all(np.isfinite(path), axis=1)]
-        if len(finite):
-            moved = max(moved, float(np.linalg.norm(finite - path[0], axis=1).max()))
+    # How far the object went, not only where it ended: a pour sets the can back, and re-seating a
+    # wedged block lifts it and sets it down a centimetre away (the result checks judge the end).
+    finite = path[np.all(np.isfinite(path), axis=1)]
+    if len(finite):
+        moved = max(moved, float(np.linalg.norm(finite - path[0], axis=1).max()))
     for colour in scene:
         if colour == tracked_colour:
             continue
@@ -267,7 +262,15 @@ def score_rollout(
         image_steps = np.linalg.norm(np.diff(centres, axis=0), axis=1) / px_per_m / gaps
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1) / gaps
         steps = np.where(image_steps > TELEPORT_IMAGE_STEP_M, steps, np.minimum(steps, image_steps))
-    ratio = a1 / max(a0, 1)
+    # Areas compared at one scale (apparent area ~ 1 / depth^2: a block carried toward the camera is
+    # not growing), and growth discounted by the share of the first outline a nearer surface hides (a
+    # block lifted out over a drawer wall is uncovered, not created). Shrinking is judged as before.
+    d1 = analysis.depth_metric[-1][analysis.masks[-1]]
+    d1 = d1[np.isfinite(d1) & (d1 > 0)]
+    scale = (float(np.median(d1)) / float(np.median(d0))) ** 2 if len(d0) and len(d1) else 1.0
+    ratio = a1 * scale / max(a0, 1)
+    hidden = occluded_share(analysis.masks[0], analysis.depth_metric[0])
+    ratio = min(ratio, max(MIN_AREA_RATIO, ratio * max(1.0 - hidden, 0.2)))
     if steps.max() > TELEPORT_STEP_M:
         return Score(rid, 0.1, False, f"physics: object jumps {steps.max() * 100:.1f} cm in one frame", "physics")
     if ratio < MIN_AREA_RATIO or ratio > 1 / MIN_AREA_RATIO:
@@ -280,7 +283,8 @@ def score_rollout(
     details = {"moved_m": moved, "max_step_m": float(steps.max()), "path_source": path_source,
                "flow_valid": flow.valid, "transport_frames": len(carry), "hand_contact_share": round(contact, 3),
                "visible_share": round(visible, 3)}
-    appeared = appeared_objects(rollout.frames[0], rollout.frames[-1], analysis.masks[-1], px_per_m)
+    appeared = appeared_objects(rollout.frames[0], rollout.frames[-1], analysis.masks[-1], px_per_m,
+                                tracked_first=analysis.masks[0])
     if appeared:
         return Score(rid, 0.1, False, f"physics: an object appears that was not in the scene "
                      f"({max(appeared) * 1e4:.0f} cm^2)", "physics", details)
@@ -295,9 +299,12 @@ def score_rollout(
     cos = float(want[:2] @ got[:2] / max(1e-9, np.linalg.norm(want[:2]) * np.linalg.norm(got[:2])))
     progress = float(got[:2] @ want[:2] / max(1e-9, want[:2] @ want[:2]))
     details.update(direction_cos=cos, progress=progress)
-    if cos < DIRECTION_COS_MIN:
+    # A heading is not defined for a move shorter than the result's own tolerance (re-seating a block
+    # wedged on its slot's rim): then only where the object ends counts.
+    headed = float(np.linalg.norm(want[:2])) >= RESULT_TOLERANCE_M
+    if headed and cos < DIRECTION_COS_MIN:
         return Score(rid, 0.2, False, f"motion: heads {np.degrees(np.arccos(np.clip(cos, -1, 1))):.0f} deg off the target", "motion", details)
-    if progress < 0.75:
+    if headed and progress < 0.75:
         return Score(rid, 0.2, False, f"motion: incomplete ({progress * 100:.0f}% of the way)", "motion", details)
     p_final = _final_position(analysis, path_all, flow.valid, dest, T_wc, K)
     if p_final is None:
