@@ -169,6 +169,7 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
             confirm = page.get_by_role("button", name="Confirm verdict")
             _wait_enabled(confirm, app, time.monotonic() + MOTION_TIMEOUT_S)
             confirm.click()
+            assert app.runner is not None
             events_path = Path(app.runner.log.dir) / "events.jsonl"
             deadline = time.monotonic() + 30.0
             confirmed: list[dict] = []

@@ -273,7 +273,7 @@ def test_moving_the_star_in_the_browser_moves_the_imagined_push(tmp_path: Path) 
             u, v = request.payload["contact_px"]
             moved = (float(round(u)), float(round(v)) + 6.0)
             _wait(page.get_by_role("button", name="Submit recovery edit").is_enabled, "the edit button", app)
-            panel = app.panels["review_recovery"]
+            panel: Any = app.panels["review_recovery"]  # a RecoveryPanel: its u / v inputs
             _fill(page, "Contact u", str(int(moved[0])))
             _fill(page, "Contact v", str(int(moved[1])))
             _wait(lambda: (float(panel.u.value), float(panel.v.value)) == moved, "the moved star on the server", app)

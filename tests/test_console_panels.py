@@ -85,8 +85,8 @@ def test_proposal_edit_carries_the_edited_first_proposal_and_mode(server) -> Non
     sent: list[Decision] = []
     panel = ProposalPanel(server, submit=sent.append, gate=lambda e: True)
     panel.show_request(_proposal_request())
-    panel.action.value = "Stack blue on red, slowly."
-    panel.target.value = ""
+    panel.action.value = "Stack blue on red, slowly."  # type: ignore[misc]  # viser types the setter via its props mixin
+    panel.target.value = ""  # type: ignore[misc]  # viser types the setter via its props mixin
     panel.answer(_Event(None), panel._edited)
     (d,) = sent
     assert d.action == "edit" and d.data["mode"] == "greedy"
@@ -94,7 +94,7 @@ def test_proposal_edit_carries_the_edited_first_proposal_and_mode(server) -> Non
     # Only the mode switched to strategic: no proposals, so the loop searches a plan first.
     sent.clear()
     panel.show_request(_proposal_request())
-    panel.mode.value = "strategic"
+    panel.mode.value = "strategic"  # type: ignore[misc]  # viser types the setter via its props mixin
     panel.answer(_Event(None), panel._edited)
     assert sent[0].data == {"mode": "strategic"}
 
@@ -108,13 +108,13 @@ def test_rollout_panel_sends_rescore_and_more(server) -> None:
     assert panel.rollout.value == "2"
     panel.answer(_Event(None), lambda: panel._selected("rescore"))
     panel.show_request(request)
-    panel.count.value = 3
+    panel.count.value = 3  # type: ignore[misc]  # viser types the setter via its props mixin
     panel.answer(_Event(None), panel._more)
     assert [(d.action, d.rollout_id, dict(d.data)) for d in sent] == [("rescore", 2, {}), ("more", None, {"count": 3})]
 
 
 def test_beam_tree_marks_the_best_path() -> None:
-    tree = [
+    tree: list[dict] = [
         {"id": 0, "parent": None, "depth": 0, "action": None, "score": 0.0, "status": "root", "best": True},
         {"id": 1, "parent": 0, "depth": 1, "action": "blue on red", "score": 0.9, "status": "kept", "best": True},
         {"id": 2, "parent": 0, "depth": 1, "action": "green on red", "score": 0.4, "status": "pruned", "best": False},

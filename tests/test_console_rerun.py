@@ -51,10 +51,11 @@ def test_console_streams_an_executed_step_to_rerun(tmp_path: Path) -> None:
     for entity in ("world/camera/depth", "world/points", "world/grasps/chosen", "world/robot/fr3_link4/mesh",
                    "decisions", "episode"):
         assert entity in rrd, f"{entity} not streamed; has {sorted(rrd)}"
+    assert app.runner is not None
     run = app.runner.log.dir
-    made = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
-    made = [e for e in made if e["kind"] == "decision_made" and e["step"] == 1]
-    texts = [v[0] for _, v in rows(rrd, "decisions", "TextLog:text")]
+    logged: list[dict] = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    made = [e for e in logged if e["kind"] == "decision_made" and e["step"] == 1]
+    texts = [str(v[0]) for _, v in rows(rrd, "decisions", "TextLog:text")]  # type: ignore[index]
     # every decision of step 1 the console's session answered is in the live recording as text
     assert len(made) >= 5 and all(any(e["kind_"] in t and e["action"] in t for t in texts) for e in made), texts
     ticks = [i for i, _ in rows(rrd, "world/robot/tcp", "Transform3D:translation") if i.get("step") == 1]

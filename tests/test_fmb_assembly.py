@@ -32,7 +32,7 @@ def _seat(world, base: FmbBase, part: str, shape: str) -> None:
     yaw = np.radians(base.yaw_deg)
     c, s = np.cos(yaw), np.sin(yaw)
     xy = np.array(base.xy) + [c * sx - s * sy, s * sx + c * sy]
-    _put(world, part, pose(*xy, base.socket_bottom_z - part_bottom(shape), base.yaw_deg))
+    _put(world, part, pose(float(xy[0]), float(xy[1]), base.socket_bottom_z - part_bottom(shape), base.yaw_deg))
 
 
 @pytest.fixture(scope="module", params=[0, 3, 7])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import socket
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,9 +86,8 @@ def _free_port() -> int:
 @pytest.mark.slow
 @pytest.mark.browser
 def test_replay_shows_the_runs_steps_in_the_browser(recorded):
-    from playwright.sync_api import sync_playwright
-
     import viser
+    from playwright.sync_api import sync_playwright
 
     root, run, world, _ = recorded
     port = _free_port()

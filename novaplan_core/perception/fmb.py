@@ -200,9 +200,9 @@ def perceive_board(obs: Observation, colour: str) -> PerceivedBoard | None:
     floor_z = float(np.percentile(np.concatenate(floors), 10)) if floors else 0.0
     pair = _leg_pair([c for c, _ in legs])
     if pair is not None:
-        a, b = pair
-        mid = 0.5 * (a + b)
-        d = b - a
+        leg_a, leg_b = pair
+        mid = 0.5 * (leg_a + leg_b)
+        d = leg_b - leg_a
         yaw_a = float((np.arctan2(d[1], d[0]) + np.pi / 2) % np.pi - np.pi / 2)
         fa, fb = _footprint_size("arch")
         sockets["arch"] = PerceivedSocket("arch", np.array([mid[0], mid[1], 0.0]), yaw_a,

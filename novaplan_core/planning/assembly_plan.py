@@ -119,14 +119,13 @@ def assembly_goal(goal: str) -> tuple[str, list[AssemblyStep]] | None:
         if any(s.part == name for s in steps):
             continue  # a later mention of a part already placed ("the arms of the purple U")
         clause = low[end: mentions[i + 1][0] if i + 1 < len(mentions) else len(low)]
-        names_u = re.search(r"\bu\b|u-shaped", clause) or (i + 1 < len(mentions) and mentions[i + 1][3] == "u")
-        across = shape != "u" and _ACROSS.search(clause) is not None and names_u
-        if across and shape != "bar":
-            across = None  # only the bar is laid across the U in this kit
+        names_u = bool(re.search(r"\bu\b|u-shaped", clause)) or (i + 1 < len(mentions) and mentions[i + 1][3] == "u")
+        # only the bar is laid across the U in this kit
+        across = shape == "bar" and _ACROSS.search(clause) is not None and names_u
         if across and u is None:
             raise ConfigError(f"goal {goal!r} lays the {name} across a U but names no coloured U part")
-        steps.append(AssemblyStep(name, shape, colour, "across" if across else "seat",
-                                  u if across else board_name))
+        onto = u if across and u is not None else board_name
+        steps.append(AssemblyStep(name, shape, colour, "across" if across else "seat", onto))
     return board_name, steps
 
 
@@ -339,7 +338,9 @@ class AssemblyPlan:
         if step.relation == "seat":
             return f"{c.reason}; a socket's 1.5 mm clearance needs a fresh insertion, not a push"
         turns = 2
-        if yaw_gap_deg(c.part.yaw_rad, self.board_map(current).sockets["u"].yaw_rad, turns) > ACROSS_YAW_DEG:
+        board = self.board_map(current)
+        if board is not None and "u" in board.sockets and \
+                yaw_gap_deg(c.part.yaw_rad, board.sockets["u"].yaw_rad, turns) > ACROSS_YAW_DEG:
             return f"{c.reason}; a push does not turn it back, so it is placed again"
         if (c.offset_m or 0.0) < PUSH_MIN_M:
             return f"{c.reason}; under {PUSH_MIN_M * 1000:.0f} mm off is too little for a controlled push"

@@ -127,7 +127,7 @@ def choose_grasp(
     if extra_candidates is None and can and contact_points is not None:
         _, extra_candidates = propose_handle_grasps(obj.points, contact_points, cfg.grasp, rng=seed)
     handle_count = 0 if extra_candidates is None else len(extra_candidates)
-    if handle_count:
+    if extra_candidates is not None and handle_count:
         cands = GraspSet.concatenate([extra_candidates, cands])
     scene = scene_points_without(obs, obj)
     sel = select_grasp(cands, obj.points, scene, cfg.grasp, contact_points=contact_points)
@@ -138,9 +138,10 @@ def choose_grasp(
         g = cands.grasp(int(idx))
         T = _wrist_friendly(g.T_world_tcp, x_ref)
         if idx < handle_count:
-            T = _path_reachable(kin, T, lift, obs.q, cfg)
-            if T is None:
+            reached = _path_reachable(kin, T, lift, obs.q, cfg)
+            if reached is None:
                 continue
+            T = reached
         else:
             try:
                 q = solve_ik(kin, T @ lift, obs.q, cfg.motion)  # pre-grasp, back along the approach

@@ -403,7 +403,9 @@ class SimVideoModel:
     def _star_point(self, ctx: Ctx, proposal: Proposal) -> np.ndarray | None:
         """World point of the red contact star on the conditioning image (``sim.star_reader``), or None."""
         image = proposal.first_frame
-        uv = find_star(image) if image is not None else None
+        if image is None:
+            return None
+        uv = find_star(image)
         if uv is None:
             return None
         scene = self.world.scene
