@@ -278,7 +278,9 @@ class AssemblyPlan:
                  "dependency_analysis": "\n".join(o.line() for o in self.orderings.orderings),
                  "valid_objects": [s.part for s in visible], "proposals": proposals}
         # done comes from the camera only: a step verified earlier but knocked loose later is pending again
-        targets = {s.part.lower(): s.onto for s in visible}  # the board for a seat, the U for the bar
+        # the U for the bar; a seat names no target object (the generic rubric would read "red board" as a
+        # red block to stack on): the assembly's own check judges where a seated part ends
+        targets = {s.part.lower(): s.onto for s in visible if s.relation == "across"}
         return postprocess_proposals(reply, n, history=(), carried=constraint_context, done=in_place,
                                      target_objects=targets)
 
