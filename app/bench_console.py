@@ -56,8 +56,9 @@ TARGETS = {"update_ms": 5.0, "execution_hz": 30.0, "click_ack_ms": 150.0, "viewe
 CONTROLLER_TICK_S = 1.0 / 60.0
 """Tick period of a watched step (``planning.loop.VIEWER_TICK_S``: ``EpisodeRunner`` uses it whenever
 ``realtime_factor`` > 0, i.e. in the console), simulated seconds."""
-CONSOLE_REDRAW_HZ = 60.0
-"""``UiPump``'s default redraw cap, which ``ConsoleApp`` uses."""
+CONSOLE_REDRAW_HZ = 40.0
+"""``UiPump``'s default redraw cap, which ``ConsoleApp`` uses (at 60 Hz ten viewers of the full scene fall
+below 20 updates a second here; at 40 Hz they keep up)."""
 VIEWER_CONNECT_TIMEOUT_S = 60.0
 """Longest wait for the viewer process to connect and receive the initial scene, seconds."""
 

@@ -27,7 +27,7 @@ class UiPump:
         max_redraw_hz: Upper bound on redraws per second.
     """
 
-    def __init__(self, handle: Callable[[Any], None], redraw: Callable[[], None], max_redraw_hz: float = 60.0):
+    def __init__(self, handle: Callable[[Any], None], redraw: Callable[[], None], max_redraw_hz: float = 40.0):
         if max_redraw_hz <= 0:
             raise ValueError(f"max_redraw_hz={max_redraw_hz} must be > 0")
         self._handle = handle
