@@ -34,7 +34,6 @@ import asyncio
 import contextlib
 import json
 import math
-import socket
 import statistics
 import subprocess
 import sys
@@ -48,7 +47,7 @@ import mujoco
 import numpy as np
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from app.bench_console_clicks import measure_clicks
+from app.bench_console_clicks import _free_port, measure_clicks
 from novaplan_core.errors import NovaPlanError
 
 TARGETS = {"update_ms": 5.0, "execution_hz": 30.0, "click_ack_ms": 150.0, "viewers10_hz": 20.0}
@@ -97,12 +96,6 @@ class ConsoleBenchConfig:
                 raise NovaPlanError(f"ConsoleBenchConfig.{name}={getattr(self, name)} must be >= 1")
         if not self.viewer_seconds > 0.5:
             raise NovaPlanError(f"ConsoleBenchConfig.viewer_seconds={self.viewer_seconds} must be > 0.5 s")
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _rate_hz(stamps: list[float]) -> float:

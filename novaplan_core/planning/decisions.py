@@ -46,6 +46,11 @@ def _text(where: str, value: Any) -> str:
     return value.strip()
 
 
+def _validated(apply: Callable[..., Any], *args: Any) -> None:
+    """Run ``apply`` for its validation only (it raises ConfigError on a bad override)."""
+    apply(*args)
+
+
 # -- proposals ----------------------------------------------------------------------------------
 
 def edited_proposals(decision: Decision, current: Sequence[Proposal], mode: str,
@@ -95,7 +100,7 @@ def proposal_request(step: int, proposals: Sequence[Proposal], mode: str, object
         default=Decision("approve", note="auto: the planner's proposal"),
         payload={"proposals": [p.record() for p in proposals], "mode": mode, "modes": list(PLAN_MODES),
                  "objects": list(objects), "notes": list(notes)},
-        check=lambda d: None if edited_proposals(d, proposals, mode, known_object) else None,
+        check=lambda d: _validated(edited_proposals, d, proposals, mode, known_object),
     )
 
 
@@ -247,7 +252,7 @@ def recovery_request(step: int, attempt: int, plan: RecoveryPlan, obs: Observati
                  "contact_px": list(plan.contact_px) if plan.contact_px is not None else None,
                  "finger": plan.finger, "fingers": list(CONTACT_FINGERS), "prompt": plan.video_prompt,
                  "image_size": [obs.intrinsics.width, obs.intrinsics.height]},
-        check=lambda d: None if edited_recovery(d, plan, obs) else None,
+        check=lambda d: _validated(edited_recovery, d, plan, obs),
     )
 
 
