@@ -144,7 +144,7 @@ def test_selected_grasp_is_near_the_human_contacts(case):
     removed = np.array([r == "contact" for r in sel.removed_by])
     far = palm_line_distances(grasps, scene.contact_points).max(axis=1) > CFG.contact_max_dist_m
     assert np.array_equal(removed, far) and sel.num_removed_contact == far.sum()
-    assert sum(sel.counts[k] for k in ("contact", "collision", "no_support", "kept")) == len(grasps)
+    assert sum(sel.counts[k] for k in ("contact", "collision", "object_collision", "no_support", "kept")) == len(grasps)
     assert np.all(sel.scores[[r is not None for r in sel.removed_by]] == 0.0)
 
 
@@ -293,3 +293,29 @@ def test_benchmark_inputs_and_timing():
     print(f"propose 5000: {t1 - t0:.3f} s; select 5000 x 20k: median {np.median(times):.3f} s")
     # Generous bounds for a loaded CI box; the benchmark target (select <= 0.2 s) is tracked by `novaplan bench core`.
     assert t1 - t0 < 3.0 and np.median(times) < 1.0
+
+
+def _u_part_top_cloud(step_m: float = 0.002) -> np.ndarray:
+    """Points on the top faces (z = 0.06 m) of a U part at the origin: base y in [-0.03, -0.01], x in
+    [-0.04, 0.04]; arms x in [+-0.02, +-0.04], y in [-0.01, 0.03] (sim.props.PART_BOXES["u"])."""
+    xs = np.arange(-0.04, 0.04 + 1e-9, step_m)
+    ys = np.arange(-0.03, 0.03 + 1e-9, step_m)
+    X, Y = np.meshgrid(xs, ys)
+    keep = (Y <= -0.01) | (np.abs(X) >= 0.02)
+    return np.column_stack([X[keep], Y[keep], np.full(keep.sum(), 0.06)])
+
+
+def test_a_grasp_whose_pad_lands_on_the_object_itself_is_removed():
+    """Closing on the right arm (x 0.02..0.04) with a 60 mm width centred at x = 0.01 puts the far pad
+    on the left arm at the 85 mm approach opening; a grasp across the U's base is kept."""
+    pts = _u_part_top_cloud()
+    Ts = frames_from_axes(np.array([[1.0, 0, 0], [0, 1.0, 0]]), np.array([[0, 0, -1.0], [0, 0, -1.0]]),
+                          np.array([[0.01, 0.0, 0.045], [0.0, -0.02, 0.045]]))
+    grasps = GraspSet(Ts, np.array([0.06, 0.02]), np.array([0.9, 0.5]))
+    sel = select_grasp(grasps, pts, np.zeros((0, 3)), CFG)
+    assert sel.removed_by == ("object_collision", None)
+    assert sel.best_index == 1
+    assert sel.counts["object_collision"] == 1
+    # the far pad's box at the approach opening holds left-arm points (x < -0.02): why it was removed
+    in_pads = points_in_gripper(to_gripper(Ts[0], pts), CFG.max_opening_m)
+    assert in_pads.any() and pts[in_pads, 0].max() < -0.02 + 1e-9

@@ -9,7 +9,10 @@ GraspGen's gripper frame: TCP origin between the pads, +Z approach, +X closing, 
    human fingertip contact points (skipped without contact points);
 2. collision: drop g when a scene point (the scene without the object) is within
    ``collision_threshold_m`` of the gripper boxes;
-3. support: S_support = fraction of object points within ``support_radius_m`` of the
+3. object collision: drop g when a point of the object itself is within ``collision_threshold_m``
+   of the gripper boxes at the approach opening: a pad or finger that would come down on the
+   object (one arm of a U grasped with the other pad on the second arm) never reaches its pose;
+4. support: S_support = fraction of object points within ``support_radius_m`` of the
    closing region between the pads; g with S_support = 0 is dropped.
 
 Survivors are ranked by S_total = S_conf * S_support * S_clear, S_clear = 1 when they also keep
@@ -37,6 +40,7 @@ TIGHT_FACTOR = 0.5
 """S_total of a survivor that is collision free but not by ``PREFERRED_CLEARANCE_M`` is scaled by this."""
 REMOVED_CONTACT = "contact"
 REMOVED_COLLISION = "collision"
+REMOVED_OBJECT_COLLISION = "object_collision"
 REMOVED_NO_SUPPORT = "no_support"
 
 
@@ -53,19 +57,23 @@ class GraspSelection:
     support: np.ndarray
     """(G,) S_support; 0 where a candidate was filtered before scoring."""
     removed_by: tuple[str | None, ...]
-    """(G,) the filter that dropped each candidate ("contact", "collision", "no_support") or None if kept."""
+    """(G,) the filter that dropped each candidate ("contact", "collision", "object_collision",
+    "no_support") or None if kept."""
     num_candidates: int
     num_removed_contact: int
     num_removed_collision: int
     num_removed_no_support: int
     num_kept: int
+    num_removed_object_collision: int = 0
 
     @property
     def counts(self) -> dict[str, int]:
         """Candidates in, removed per filter, and kept."""
         return {
             "candidates": self.num_candidates, REMOVED_CONTACT: self.num_removed_contact,
-            REMOVED_COLLISION: self.num_removed_collision, REMOVED_NO_SUPPORT: self.num_removed_no_support,
+            REMOVED_COLLISION: self.num_removed_collision,
+            REMOVED_OBJECT_COLLISION: self.num_removed_object_collision,
+            REMOVED_NO_SUPPORT: self.num_removed_no_support,
             "kept": self.num_kept,
         }
 
@@ -153,6 +161,16 @@ def select_grasp(
         removed[idx[~free]] = REMOVED_COLLISION
         alive[idx[~free]] = False
 
+    idx = np.flatnonzero(alive)
+    if len(idx):
+        sub = grasps.subset(idx)
+        # at the approach opening the pads stand clear of what they will close on; an object point
+        # inside a pad, finger or the housing there is part of the object the gripper lands on
+        free = collision_free(sub.Ts_world_tcp, np.maximum(sub.widths_m, opening), obj,
+                              cfg.collision_threshold_m, tree=cKDTree(obj))
+        removed[idx[~free]] = REMOVED_OBJECT_COLLISION
+        alive[idx[~free]] = False
+
     support = np.zeros(G)
     idx = np.flatnonzero(alive)
     if len(idx):
@@ -173,12 +191,14 @@ def select_grasp(
                                    PREFERRED_CLEARANCE_M, tree=tree if tree is not None else cKDTree(scene))
             clear[idx[~roomy]] = TIGHT_FACTOR
     scores = np.where(alive, grasps.confidence * support * clear, 0.0)
-    counts = {k: int(np.sum(removed == k)) for k in (REMOVED_CONTACT, REMOVED_COLLISION, REMOVED_NO_SUPPORT)}
+    counts = {k: int(np.sum(removed == k))
+              for k in (REMOVED_CONTACT, REMOVED_COLLISION, REMOVED_OBJECT_COLLISION, REMOVED_NO_SUPPORT)}
     if not alive.any():
         raise GraspError(
             f"no grasp survived selection: {G} candidates, removed {counts[REMOVED_CONTACT]} by contact "
             f"(palm line > {cfg.contact_max_dist_m} m from the contacts), {counts[REMOVED_COLLISION]} by "
-            f"collision (< {cfg.collision_threshold_m} m), {counts[REMOVED_NO_SUPPORT]} with no support "
+            f"collision (< {cfg.collision_threshold_m} m), {counts[REMOVED_OBJECT_COLLISION]} landing on the "
+            f"object itself, {counts[REMOVED_NO_SUPPORT]} with no support "
             f"within {cfg.support_radius_m} m"
         )
     best_index = int(np.argmax(scores))
@@ -188,5 +208,6 @@ def select_grasp(
         best=best, best_index=best_index, scores=scores, support=support, removed_by=tuple(removed.tolist()),
         num_candidates=G, num_removed_contact=counts[REMOVED_CONTACT],
         num_removed_collision=counts[REMOVED_COLLISION], num_removed_no_support=counts[REMOVED_NO_SUPPORT],
+        num_removed_object_collision=counts[REMOVED_OBJECT_COLLISION],
         num_kept=int(alive.sum()),
     )
