@@ -27,6 +27,7 @@ import numpy as np
 from novaplan_core.backends.schemas import FINISH_ACTION
 from novaplan_core.errors import ConfigError, PerceptionError
 from novaplan_core.perception.fmb import (
+    FLAT_SPREAD_M,
     PART_HEIGHTS_M,
     PerceivedBoard,
     PerceivedPart,
@@ -34,7 +35,8 @@ from novaplan_core.perception.fmb import (
     perceive_part,
     yaw_gap_deg,
 )
-from novaplan_core.perception.segmentation import HSV_RANGES
+from novaplan_core.perception.segmentation import HSV_RANGES, colour_of
+from novaplan_core.planning.part_seating import PartPlace
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
     Ordering,
@@ -53,8 +55,6 @@ SEAT_TOP_M = 0.006
 """... its top within this of the socket floor plus the part's height, metres (resting on the rim: +15 mm) ..."""
 SEAT_YAW_DEG = 8.0
 """... turned like the socket within this (modulo the shape's symmetry), degrees ..."""
-FLAT_SPREAD_M = 0.008
-"""... and flat: its top band's height spread below this, metres (a 20 deg tilt spreads 15-30 mm)."""
 ACROSS_XY_M = 0.010
 """The bar lies across the U when its centre is this close to the U arms' top centre, metres."""
 ACROSS_YAW_DEG = 12.0
@@ -319,6 +319,27 @@ class AssemblyPlan:
         value = 0.9 + 0.1 * max(0.0, 1.0 - (c.offset_m or 0.0) / tol)
         return dataclasses.replace(score, score=round(value, 3), details=details,
                                    reason=f"result: the imagined end shows it in place ({c.reason})")
+
+    def place_for(self, obs: Observation, proposal: Proposal) -> PartPlace | None:
+        """Where the part ``proposal`` moves ends (for ``part_seating.seat_part``), from the camera; None if unseen.
+
+        A seat: the kept socket map's socket of the part's shape, floor at the socket floor. Across:
+        the U's two arm tops as the live view shows the U.
+        """
+        step = self.step_of(proposal)
+        if step is None:
+            return None
+        board = self.board_map(obs)
+        if step.relation == "seat":
+            if board is None or step.shape not in board.sockets:
+                return None
+            sock = board.sockets[step.shape]
+            return PartPlace(sock.centre[:2].copy(), sock.yaw_rad, TURNS[step.shape], board.floor_z)
+        u = perceive_part(obs, "u", colour_of(step.onto))
+        if u is None:
+            return None
+        c, s = np.cos(u.yaw_rad), np.sin(u.yaw_rad)
+        return PartPlace(u.centre[:2] + U_ARMS_CENTRE_Y_M * np.array([-s, c]), u.yaw_rad, 2, u.top_z)
 
     def regrasp_reason(self, current: Observation, proposal: Proposal) -> str | None:
         """Why a push cannot fix the failed step (the part is tilted, off its height or far off), or None.

@@ -11,10 +11,12 @@ from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, GraspError, IKError
 from novaplan_core.grasping.grasp_set import GraspSet
 from novaplan_core.grasping.handle_grasp import propose_handle_grasps
+from novaplan_core.grasping.part_grasp import part_shape_of, propose_part_grasps
 from novaplan_core.grasping.proposer import AntipodalGraspProposer
 from novaplan_core.grasping.selection import GraspSelection, select_grasp
 from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
 from novaplan_core.perception.can import is_can
+from novaplan_core.perception.fmb import FLAT_SPREAD_M, perceive_part
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
@@ -116,7 +118,9 @@ def choose_grasp(
             GraspGen client); default the built-in antipodal sampler.
         extra_candidates: grasps of a task-specific source tried ahead of the proposer's when they
             survive the filters. None: for a watering can with contact points, the grasps across
-            the handle bar the contacts hold (``grasping.handle_grasp``); otherwise none.
+            the handle bar the contacts hold (``grasping.handle_grasp``); for a kit part (U, bar,
+            arch), the grasps where a hand wraps it from its perceived pose (``grasping.part_grasp``);
+            otherwise none.
     """
     if proposer is None:
         cands = AntipodalGraspProposer.from_config(cfg.grasp).propose(
@@ -126,6 +130,11 @@ def choose_grasp(
     can = is_can(obj.name)
     if extra_candidates is None and can and contact_points is not None:
         _, extra_candidates = propose_handle_grasps(obj.points, contact_points, cfg.grasp, rng=seed)
+    shape = part_shape_of(obj.name)
+    if extra_candidates is None and shape is not None:
+        part = perceive_part(obs, shape, colour_of(obj.name))
+        if part is not None and part.tilt_spread_m < FLAT_SPREAD_M:  # the kit's pose of a part lying flat
+            extra_candidates = propose_part_grasps(part, cfg.grasp)
     handle_count = 0 if extra_candidates is None else len(extra_candidates)
     if extra_candidates is not None and handle_count:
         cands = GraspSet.concatenate([extra_candidates, cands])
