@@ -2,6 +2,7 @@
 
 import json
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -87,3 +88,29 @@ def test_a_block_left_off_centre_is_pushed_back_with_the_index_finger(tmp_path):
     # the push put it back: ground truth says blue rests on red again
     assert verdicts[1]["ground_truth_steps"] == 1, verdicts[1]
     assert res.recoveries_succeeded == 1
+
+
+def test_a_jammed_kit_part_stays_caught_at_its_socket_instead_of_being_thrown():
+    """A seated U set tilted overlaps its socket's walls; it is raised clear first, so it comes to rest
+    on the board's rim next to the socket (not seated, within 5 cm), not flung across the table."""
+    from novaplan_core.sim.props import FmbBase, part_bottom
+    from novaplan_core.tasks import make_world
+    from novaplan_core.tasks.fmb_assembly import BASE, U, FmbAssembly
+    from novaplan_core.tasks.layouts import pose
+    from novaplan_core.tasks.predicates import part_seated
+
+    task = FmbAssembly(0)
+    world = make_world(task, 0)
+    base = next(p for p in task.props() if isinstance(p, FmbBase))
+    sx, sy = base.socket_xy("u")
+    yaw = np.radians(base.yaw_deg)
+    socket = np.array(base.xy) + [np.cos(yaw) * sx - np.sin(yaw) * sy, np.sin(yaw) * sx + np.cos(yaw) * sy]
+    adr = world.scene.free_qpos_adr[U]
+    world.data.qpos[adr:adr + 7] = pose(*socket, base.socket_bottom_z - part_bottom("u"), base.yaw_deg)
+    mujoco.mj_forward(world.model, world.data)
+    assert part_seated(world, U, BASE)
+    rec = Injector(world, (Injection("jam", 1),), seed=0).after_step(1, U, None)
+    assert rec["failure"] == "jam" and rec["raised_m"] > 0.005
+    p = world.data.qpos[adr:adr + 3]
+    assert not part_seated(world, U, BASE)
+    assert np.linalg.norm(p[:2] - socket) < 0.05 and p[2] > base.socket_bottom_z - part_bottom("u") + 0.01

@@ -41,6 +41,13 @@ MISPLACE_ON_SUPPORT_M = (0.02, 0.03)
 JAM_TILT_DEG = 22.0
 """A jammed object is left tilted by this much about a horizontal axis, degrees."""
 
+JAM_OVERLAP_M = 0.001
+"""A jammed object set down overlapping anything deeper than this is raised first, metres."""
+JAM_RAISE_STEP_M = 0.001
+"""... in steps of this, metres ..."""
+JAM_MAX_RAISE_M = 0.05
+"""... by at most this, metres."""
+
 _SPEC = re.compile(r"^(?P<kind>[a-z_]+)@(?P<step>\d+)$")
 
 
@@ -145,12 +152,15 @@ class Injector:
                 axis_ang = self.rng.uniform(0, 2 * np.pi)
                 tilt = np.radians(JAM_TILT_DEG)
                 axis = np.array([np.cos(axis_ang), np.sin(axis_ang), 0.0])
-                q = np.array([np.cos(tilt / 2), *(np.sin(tilt / 2) * axis)])
+                q_tilt = np.array([np.cos(tilt / 2), *(np.sin(tilt / 2) * axis)])
+                q = np.zeros(4)
+                mujoco.mju_mulQuat(q, q_tilt, w.data.qpos[adr + 3:adr + 7].copy())  # tilted, keeping its turn
                 shift = np.cross([0.0, 0.0, 1.0], axis) * half * 0.8
                 new = p + np.array([shift[0], shift[1], half * np.sin(tilt) + 0.003])
                 w.data.qpos[adr:adr + 3] = new
                 w.data.qpos[adr + 3:adr + 7] = q
-                record = {"failure": "jam", "body": body, "tilt_deg": JAM_TILT_DEG, "support": support}
+                raised = self._clear_overlap(body, adr)
+                record = {"failure": "jam", "raised_m": raised, "body": body, "tilt_deg": JAM_TILT_DEG, "support": support}
             w.data.qvel[:] = 0.0
             mujoco.mj_forward(w.model, w.data)
             for _ in range(250):  # let it come to rest where physics puts it
@@ -158,6 +168,23 @@ class Injector:
         return record
 
     # -- helpers ------------------------------------------------------------------------------
+    def _clear_overlap(self, body: str, adr: int) -> float:
+        """Raise ``body`` until it no longer sinks into anything (a part set tilted in its socket would
+        overlap the socket's walls and be thrown out by the contact); returns the rise, metres."""
+        w = self.world
+        bid = mujoco.mj_name2id(w.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        raised = 0.0
+        while raised < JAM_MAX_RAISE_M:
+            mujoco.mj_forward(w.model, w.data)
+            deep = [c for c in w.data.contact[:w.data.ncon]
+                    if bid in (w.model.geom_bodyid[c.geom1], w.model.geom_bodyid[c.geom2])
+                    and c.dist < -JAM_OVERLAP_M]
+            if not deep:
+                break
+            w.data.qpos[adr + 2] += JAM_RAISE_STEP_M
+            raised += JAM_RAISE_STEP_M
+        return raised
+
     def _qadr(self, body: str) -> int:
         table = getattr(self.world.scene, "free_qpos_adr", {})
         if body not in table:
