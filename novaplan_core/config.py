@@ -88,9 +88,16 @@ class SwitchConfig:
 
     theta_max_deg: float = 45.0
     """theta_max: switch to hand flow when any adjacent-pair rotation exceeds this, degrees."""
+    min_rotation_points: int = 12
+    """A moving adjacent pair tracked on fewer points than this cannot verify its rotation (a watering can
+    tilting 40-55 deg keeps 6-11 points, whose fit reports 26-34 deg): the object flow counts as invalid
+    for the switch, so a valid hand flow is used (0 = the contract's rule only)."""
 
     def __post_init__(self) -> None:
         _check_range("theta_max_deg", self.theta_max_deg, 0.0, 180.0)
+        n = self.min_rotation_points
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ConfigError(f"min_rotation_points={n!r} must be an int >= 0 (0 turns the check off)")
 
 
 @dataclass(frozen=True)
@@ -107,12 +114,19 @@ class HandCalibrationConfig:
     """Grasp-mode candidates whose scale exceeds the fingers' median by more than this are not contacts (inf = paper's plain max)."""
     fingertip_radius_px: int = 15
     """Radius of each projected fingertip circle, pixels."""
+    occlusion_margin_m: float = 0.01
+    """The grasp prior's fingertip snap (at the rest frame) ignores object points nearer the camera than the
+    depth seen at the tip's pixel by more than this (a surface in front of the finger), metres; inf = off."""
     delta_grasp_m: float = 0.05
     """delta: distance to the release position that starts the drift ramp, grasp mode, metres."""
     delta_non_prehensile_m: float = 0.02
     """delta for non-prehensile mode, metres."""
     max_out_of_frame: float = 0.30
     """Reject a rollout's hand flow when more than this fraction of the hand mask is outside the image."""
+
+    def __post_init__(self) -> None:
+        if not self.occlusion_margin_m >= 0.0:  # NaN fails too
+            raise ConfigError(f"occlusion_margin_m={self.occlusion_margin_m!r} must be >= 0 metres (inf turns it off)")
 
 
 @dataclass(frozen=True)

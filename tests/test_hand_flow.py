@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from novaplan_core.config import HandCalibrationConfig
-from novaplan_core.errors import CalibrationError
+from novaplan_core.errors import CalibrationError, ConfigError
 from novaplan_core.geometry.palm_frame import hand_mask, out_of_frame_fractions, palm_frame, palm_frames
 from novaplan_core.perception import hand_flow as hf
 from novaplan_core.perception.pointcloud import project
@@ -373,3 +373,31 @@ def test_scaled_vertices_layers():
     rejected = hf.calibrate_hand_flow(track, np.repeat(base["masks"][:1], T, 0), base["depth"], K, CFG)
     with pytest.raises(CalibrationError, match="needs a calibration"):
         hf.scaled_vertices(rejected, track, 5, "green")
+
+
+def test_tip_snap_skips_a_surface_in_front_of_the_finger():
+    """A fingertip disc over a depth edge: a can's body 8 cm in front (left), the handle it holds
+    behind (right), the finger itself seen at the tip's pixel. The plain disc mean lands between
+    the two surfaces; with the visibility bound the snap is on the handle, within 2 mm."""
+    u0, v0, r = int(K.cx), int(K.cy), CFG.fingertip_radius_px
+    z_body, z_handle, z_finger = 0.70, 0.78, 0.772
+    mask = np.zeros((K.height, K.width), bool)
+    depth = np.full((K.height, K.width), 1.2)  # the table behind
+    ys, xs = np.mgrid[0:K.height, 0:K.width]
+    disc = (xs - u0) ** 2 + (ys - v0) ** 2 <= (r + 3) ** 2
+    body, handle = disc & (xs < u0 - 2), disc & (xs > u0 + 2)
+    mask[body | handle] = True
+    depth[body], depth[handle] = z_body, z_handle
+    depth[disc & ~mask] = z_finger  # the finger's strip, not the object
+    tip_true = np.array([(u0 - K.cx) / K.fx, (v0 - K.cy) / K.fy, 1.0]) * 0.785  # on the handle's near side
+    raw = 1.3 * tip_true  # the estimate: right ray, wrong depth
+    plain = hf._tip_scale(raw, mask, depth, K, r)
+    snapped = hf._tip_scale(raw, mask, depth, K, r, CFG.occlusion_margin_m)
+    assert plain is not None and snapped is not None
+    assert (plain * raw)[2] == pytest.approx(0.5 * (z_body + z_handle), abs=0.005)  # empty space: 4 cm off both
+    assert (snapped * raw)[2] == pytest.approx(z_handle, abs=0.002)
+    # nothing in front of the finger: the bound changes nothing
+    flat = np.where(mask, z_handle, depth)
+    assert hf._tip_scale(raw, mask, flat, K, r, CFG.occlusion_margin_m) == pytest.approx(hf._tip_scale(raw, mask, flat, K, r))
+    with pytest.raises(ConfigError, match="occlusion_margin_m"):
+        HandCalibrationConfig(occlusion_margin_m=-0.01)

@@ -4,6 +4,9 @@ against the simulator's ground truth (sidecar, body poses)."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import numpy as np
 import pytest
 
@@ -36,6 +39,12 @@ BAR_FIT_TOL_M = 0.003
 """The fitted bar's centre lies this close to the true axis (measured: < 0.5 mm), metres."""
 GRASP_AXIS_TOL_M = 0.005
 """The chosen grasp's TCP lies this close to the true bar axis, metres."""
+SPARSE_TILT = ((1, 101000), (8, 801000))
+"""(task seed, rollout seed) of clean pours whose tilt keeps 6-9 tracked points on a step, which the
+contract's fit turns into 26-34 deg (under theta_max): the flow is valid by the contract's rule."""
+HANDLE_BEHIND_BODY = ((2, 201000), (5, 501000))
+"""(task seed, rollout seed) of clean pours where the camera sees the handle just behind the can's body:
+the contact tip's disc spans the body (7-10 cm nearer) and the handle."""
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +61,25 @@ def scene():
         r = video.generate(world.copy_data(), proposal, seed, num_frames=41, fps=16, rollout_id=0)
         out.append((r, analyze_rollout(r, obs, cfg)))
     return world, obs, cfg, out
+
+
+@functools.cache
+def _layout(task_seed: int):
+    """(world, observation) of the task's layout for ``task_seed``, reset as an episode resets it."""
+    task = make_task("water_plant", task_seed)
+    world = world_for(task, task_seed, None)
+    world.reset(task_seed, layout=task.layout())
+    return world, world.observe()
+
+
+def _pour(task_seed: int, rollout_seed: int):
+    """(world, obs, cfg, rollout, analysis, hand flow) of one imagined pour on a task seed's layout."""
+    world, obs = _layout(task_seed)
+    cfg = NovaPlanConfig()
+    proposal = Proposal(action=pour_action("cyan watering can"), track_object="cyan watering can")
+    r = SimVideoModel(world).generate(world.copy_data(), proposal, rollout_seed, num_frames=41, fps=16, rollout_id=0)
+    a = analyze_rollout(r, obs, cfg)
+    return world, obs, cfg, r, a, _hand(r, a, obs, cfg)
 
 
 def _bar_distance(world, x: np.ndarray) -> float:
@@ -203,3 +231,41 @@ def test_executed_pour_tilts_the_can_over_the_pot_and_sets_it_upright():
     # set down where the video puts it (the arrival anchor), not where the hand's drift would
     end = np.asarray(r.sidecar["object_poses_world"][CAN])[-1, :3]
     assert np.linalg.norm(world.object_pose(CAN)[0][:2] - end[:2]) < 0.03
+
+
+@pytest.mark.parametrize("task_seed,rollout_seed", SPARSE_TILT)
+def test_a_tilt_tracked_on_too_few_points_selects_hand_flow(task_seed, rollout_seed):
+    """The contract's rule keeps object flow here (no failed step, fitted rotation < 45 deg), and object
+    flow of the big tilt fails; too few points to verify the rotation make the flow invalid instead."""
+    _, _, cfg, r, a, hand = _pour(task_seed, rollout_seed)
+    assert hand.valid, hand.rejection_reason
+    tilt = r.sidecar["motion"]["pour_frames"][0]
+    assert a.flow.valid and a.flow.max_rotation_deg < cfg.switch.theta_max_deg  # measured: 25.8, 34.3 deg
+    assert min(a.flow.valid_point_counts[tilt - 4:tilt + 10]) < cfg.switch.min_rotation_points  # measured: 6
+    rec = flow_switch_record(a.flow, cfg.switch.theta_max_deg, hand.record(),
+                             min_rotation_points=cfg.switch.min_rotation_points)
+    assert rec["selected_flow"] == "hand" and not rec["switch_to_hand"]
+    assert rec["reason"].startswith("object flow invalid: rotation unverified at steps")
+    assert flow_switch_record(a.flow, cfg.switch.theta_max_deg, hand.record(), min_rotation_points=0)[
+        "selected_flow"] == "object"  # the contract's rule alone
+
+
+@pytest.mark.parametrize("task_seed,rollout_seed", HANDLE_BEHIND_BODY)
+def test_contact_prior_on_a_handle_seen_behind_the_body(task_seed, rollout_seed):
+    """Measured: the prior sits 1.9 / 2.0 cm from the bar's axis; the plain disc mean put it 5.2 / 6.1 cm
+    off, on the body, and the contact filter then kept 3 / 0 of the 56 handle grasps."""
+    world, obs, cfg, r, a, hand = _pour(task_seed, rollout_seed)
+    onset = motion_onset(a, hand)
+    c = contact_points_world(hand, obs.T_world_cam, onset)
+    assert _bar_distance(world, c[0]) < HANDLE_CONTACT_TOL_M
+    plain_cfg = dataclasses.replace(cfg.hand, occlusion_margin_m=float("inf"))
+    est = SimHandEstimator().estimate(r, obs.T_world_cam, seed=r.seed)
+    plain = calibrate_hand_flow(HandTrack(joints=np.nan_to_num(est.joints), valid=est.valid), a.masks,
+                                a.depth_metric, obs.intrinsics, plain_cfg, mode="grasp")
+    assert _bar_distance(world, contact_points_world(plain, obs.T_world_cam, onset)[0]) > 0.04
+    kin = Fr3Kinematics(world.model)
+    can = perceive_can(obs, "cyan watering can")
+    choice = choose_grasp(obs, can, cfg, kin, x_ref=_x_ref(kin, obs), contact_points=c, seed=r.seed)
+    assert choice.method == "hand_guided"
+    assert _bar_distance(world, choice.grasp.T_world_tcp[:3, 3]) < GRASP_AXIS_TOL_M
+    assert choice.grasp.width_m == pytest.approx(2 * WateringCan.HANDLE_RADIUS, abs=0.004)

@@ -142,6 +142,10 @@ class HandFlowResult:
         resting object, so its prior is the same snap (``_tip_scale``) made at the frame where
         the video's object still agrees with it: on handle grasps 1.7-2.5 cm from the bar's
         axis (the true tips sit 2 cm from it) where the t_start scale put it 2-7 cm off.
+        The snap leaves out object points in front of what the camera sees at the tip
+        (``HandCalibrationConfig.occlusion_margin_m``): with the handle seen just behind the
+        can's body, the plain disc mean put the prior 4-6 cm from the bar, on the body, and
+        the contact filter then dropped nearly all handle grasps (0-7 of 56 kept, 3 seeds in 10).
         """
         if self.t_rest < 0 or not np.isfinite(self.s_rest) or not np.all(np.isfinite(self.tips_raw[self.t_rest])):
             return None
@@ -290,8 +294,38 @@ def _centre(region: np.ndarray, depth: np.ndarray, K: CameraIntrinsics, x0: int 
     return unproject(np.stack([us + x0, vs + y0], axis=1).astype(np.float64), z[vs, us], K).mean(axis=0)
 
 
-def _tip_scale(tip: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: CameraIntrinsics, radius: float) -> float | None:
-    """s minimising |s tip - c|, c = centre of the object points within ``radius`` px of the projected tip."""
+TIP_DEPTH_WINDOW_PX = 1
+"""Half side of the pixel window at the projected fingertip whose nearest depth bounds the tip's depth
+(a 3 x 3 window: one stray edge pixel does not decide), pixels."""
+
+
+def _seen_depth_at(depth: np.ndarray, uv: np.ndarray) -> float:
+    """Nearest valid depth in the ``TIP_DEPTH_WINDOW_PX`` window around pixel ``uv``, metres (NaN: none)."""
+    h, w = depth.shape
+    u, v = int(np.rint(uv[0])), int(np.rint(uv[1]))
+    r = TIP_DEPTH_WINDOW_PX
+    z = depth[max(0, v - r):min(h, v + r + 1), max(0, u - r):min(w, u + r + 1)]
+    z = z[np.isfinite(z) & (z > 0)]
+    return float(z.min()) if z.size else float("nan")
+
+
+def _tip_scale(tip: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: CameraIntrinsics, radius: float,
+               occlusion_margin_m: float = float("inf")) -> float | None:
+    """s minimising |s tip - c|, c = centre of the object points within ``radius`` px of the projected tip.
+
+    Whatever the camera sees at the tip's own pixel (the finger, or what hides it) is at or in front of
+    the tip, so the nearest depth seen there bounds the tip's depth from below. Object points nearer
+    the camera than that bound by more than ``occlusion_margin_m`` (metres) are a surface in front of
+    the finger, not the one it touches, and are left out of c. A disc over a depth edge (a watering
+    can's handle seen just behind the body's silhouette: body 7-10 cm nearer than the handle) would
+    otherwise average the two surfaces into empty space between them. With no point left behind the
+    bound (or no depth seen at the tip) every disc point counts, as in the plain rule.
+
+    The default (inf) is the plain rule, which the dual anchors keep: their scales also choose the
+    contact finger by the fingers' consensus, which the bound shifts by up to 2.5% on fingers near a
+    block's edges (flipping ring / pinky in 2 of 12 floating-hand cases), and the anchors' residual
+    error is what ``d_err`` ramps out. The grasp prior (``HandFlowResult.rest_contact``) uses it.
+    """
     if tip[2] < MIN_Z_M:
         return None
     u, v = project(tip[None], K)[0]
@@ -300,7 +334,12 @@ def _tip_scale(tip: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: CameraIn
     if x1 < x0 or y1 < y0:
         return None
     ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-    c = _centre(((xs - u) ** 2 + (ys - v) ** 2 <= radius ** 2) & mask[y0:y1 + 1, x0:x1 + 1], depth, K, x0, y0)
+    region = ((xs - u) ** 2 + (ys - v) ** 2 <= radius ** 2) & mask[y0:y1 + 1, x0:x1 + 1]
+    bound = _seen_depth_at(depth, np.array([u, v]))
+    if np.isfinite(bound) and np.isfinite(occlusion_margin_m):
+        behind = region & (depth[y0:y1 + 1, x0:x1 + 1] >= bound - occlusion_margin_m)
+        region = behind if behind.any() else region
+    c = _centre(region, depth, K, x0, y0)
     return None if c is None else float(tip @ c / (tip @ tip))
 
 
@@ -416,7 +455,7 @@ def calibrate_hand_flow(track: HandTrack, masks: np.ndarray, depth: np.ndarray, 
         rest = rest_frame(M, track.valid, t0)
         if rest is not None:
             t_rest = rest
-            s = _tip_scale(raw[rest], M[rest], D[rest], K, cfg.fingertip_radius_px)
+            s = _tip_scale(raw[rest], M[rest], D[rest], K, cfg.fingertip_radius_px, cfg.occlusion_margin_m)
             s_rest = float("nan") if s is None else s
     return HandFlowResult(
         t_rest=t_rest, s_rest=s_rest,
