@@ -193,6 +193,28 @@ def test_branch_flip_is_rejected(kin, monkeypatch):
         plan_joint_trajectory(kin, wps, np.full(2, OPEN), HOME_QPOS, CFG)
 
 
+def test_the_last_waypoint_in_joint_space_ends_at_q_last(kin):
+    """From a wrist turned 60 deg the park is reached by joint interpolation: the last sample is
+    HOME_QPOS, each joint stays between its start and end values on that segment, within its limits."""
+    R = np.diag([1.0, -1.0, -1.0])
+    c, s = np.cos(np.radians(60)), np.sin(np.radians(60))
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
+    T[:3, 3] = [0.45, 0.2, 0.2]
+    park = kin.fk(HOME_QPOS)
+    tr = plan_joint_trajectory(kin, np.array([T, park]), np.full(2, OPEN), HOME_QPOS, CFG, q_last=HOME_QPOS)
+    assert np.allclose(tr.q[-1], HOME_QPOS, atol=1e-6)
+    assert np.linalg.norm(tr.Ts_world_tcp[-1, :3, 3] - park[:3, 3]) < 1e-4
+    at_T = int(np.argmin(np.linalg.norm(tr.Ts_world_tcp[:, :3, 3] - T[:3, 3], axis=1)))
+    back = tr.q[at_T:]
+    # joint interpolation: every joint stays between its value at T and home (spline overshoot < 2 mrad)
+    lo, hi = np.minimum(back[0], HOME_QPOS) - 2e-3, np.maximum(back[0], HOME_QPOS) + 2e-3
+    assert np.all(back >= lo) and np.all(back <= hi)
+    assert np.all(tr.q >= kin.lower - 1e-9) and np.all(tr.q <= kin.upper + 1e-9)
+    with pytest.raises(ConfigError, match="q_last="):
+        plan_joint_trajectory(kin, np.array([T, park]), np.full(2, OPEN), HOME_QPOS, CFG, q_last=np.full(7, 9.0))
+
+
 def test_hold_and_validation(kin):
     h = hold(HOME_QPOS, OPEN, 0.5, kin=kin)
     assert h.duration == pytest.approx(0.5) and np.allclose(h.qd, 0.0)

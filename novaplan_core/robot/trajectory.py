@@ -188,12 +188,20 @@ def _spline(times: np.ndarray, Q: np.ndarray, stops: np.ndarray) -> CubicHermite
     return CubicHermiteSpline(times, Q, D, axis=0)
 
 
+def _joint_segment(q_from: np.ndarray, q_to: np.ndarray) -> list[np.ndarray]:
+    """Joint-space knots from ``q_from`` to ``q_to``, at most ``MAX_STEP_RAD`` per joint apart, ending at ``q_to``."""
+    n = max(1, math.ceil(float(np.abs(q_to - q_from).max()) / MAX_STEP_RAD))
+    return [q_from + (q_to - q_from) * (k / n) for k in range(1, n + 1)]
+
+
 def plan_joint_trajectory(
     kin: Fr3Kinematics,
     Ts_world_tcp: np.ndarray,
     gripper: np.ndarray,
     q_start: np.ndarray,
     cfg: MotionConfig,
+    *,
+    q_last: np.ndarray | None = None,
 ) -> JointTrajectory:
     """Plan a timed joint trajectory through TCP waypoints, starting at rest at q_start.
 
@@ -205,6 +213,10 @@ def plan_joint_trajectory(
             waypoint, so give a closing/opening its own segment (same pose twice).
         q_start: (7,) current joint angles, rad; the first sample (gripper[0] there).
         cfg: velocity_scale, max_ee_speed_mps and the IK settings.
+        q_last: (7,) joint angles of the last waypoint (e.g. the park pose, HOME_QPOS), reached
+            in joint space from the one before: a retreat to park from a turned wrist, straight in
+            Cartesian space, can pass a pose where the IK flips branch. The last TCP waypoint
+            is then ignored (give its FK); the safety check still covers the swept arm.
 
     Returns:
         The resampled trajectory (``SAMPLE_RATE_HZ``), at rest at both ends.
@@ -236,10 +248,19 @@ def plan_joint_trajectory(
     poses = [kin.fk(q0)] + list(Ts)
     gvals = [g[0]] + list(g)
     q = q0
+    if q_last is not None:
+        q_last = np.asarray(q_last, dtype=float)
+        if q_last.shape != (7,) or np.any(q_last < kin.lower) or np.any(q_last > kin.upper):
+            raise ConfigError(f"q_last={np.round(q_last, 4).tolist()} rad must be (7,) within the joint limits")
     for i in range(len(poses) - 1):
         first = len(Q)
-        for T in _interpolate_segment(poses[i], poses[i + 1]):
-            q_new = solve_ik(kin, T, q, cfg)
+        steps: list[tuple[np.ndarray | None, np.ndarray]]
+        if q_last is not None and i == len(poses) - 2:
+            steps = [(qk, kin.fk(qk)) for qk in _joint_segment(q, q_last)]
+        else:
+            steps = [(None, T) for T in _interpolate_segment(poses[i], poses[i + 1])]
+        for q_fixed, T in steps:
+            q_new = q_fixed if q_fixed is not None else solve_ik(kin, T, q, cfg)
             jump = np.abs(q_new - q)
             if jump.max() > BRANCH_FLIP_RAD:
                 j = int(jump.argmax())
