@@ -95,7 +95,7 @@ def test_a_jammed_kit_part_stays_caught_at_its_socket_instead_of_being_thrown():
     on the board's rim next to the socket (not seated, within 5 cm), not flung across the table."""
     from novaplan_core.sim.props import FmbBase, part_bottom
     from novaplan_core.tasks import make_world
-    from novaplan_core.tasks.fmb_assembly import BASE, U, FmbAssembly
+    from novaplan_core.tasks.fmb_assembly import BASE, FmbAssembly, U
     from novaplan_core.tasks.layouts import pose
     from novaplan_core.tasks.predicates import part_seated
 
