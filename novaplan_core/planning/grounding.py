@@ -8,6 +8,7 @@ a pre-grasp approach, the grasp, the transport, the release and a retreat.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,8 +16,12 @@ import numpy as np
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import TrackingError
 from novaplan_core.grasping.top_grasp import Grasp
+from novaplan_core.perception.fmb import PerceivedPart
+from novaplan_core.perception.props import PerceivedReceptacle
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject
+from novaplan_core.planning.part_seating import PartPlace, seat_part
+from novaplan_core.planning.seating import release_opening, seat_in_receptacle, seats, with_block_bottom
 from novaplan_core.planning.switching import flow_switch_record
 from novaplan_core.sim.scene import GRIPPER_STROKE
 from novaplan_core.types import Observation
@@ -49,6 +54,8 @@ class GroundedMotion:
     Ts_motion_cam: np.ndarray
     """(K, 4, 4) object motion frame 0 -> frame_indices[k], camera frame."""
     switch_record: dict
+    part_seat: dict | None = None
+    """How a kit part's end was seated (``part_seating.seat_part``'s record), or None."""
 
     @property
     def relative_ee_transforms(self) -> np.ndarray:
@@ -125,7 +132,8 @@ def respect_supports(
 def ground_object_flow(
     analysis: RolloutAnalysis, obs: Observation, target: PerceivedObject, cfg: NovaPlanConfig, grasp: Grasp,
     *, T_world_park: np.ndarray | None = None, support: PerceivedObject | None = None,
-    switch_record: dict | None = None,
+    switch_record: dict | None = None, seat: PerceivedReceptacle | None = None,
+    part_seat: tuple[PerceivedPart, PartPlace] | None = None,
 ) -> GroundedMotion:
     """Turn the object's tracked motion into TCP waypoints through a fixed grasp.
 
@@ -135,6 +143,10 @@ def ground_object_flow(
         support: the perceived object the action places onto, if any; with the table it
             bounds how low the carried object may go (see ``respect_supports``).
         switch_record: the flow-switch decision record to carry along (computed here when None).
+        seat: the receptacle an insertion goes into; a slot's end pose is seated square, flat and
+            centred in it (``seating.seat_in_receptacle``).
+        part_seat: a kit part (as perceived before the grasp) and where it goes; the end pose is
+            seated flat and square there (``part_seating.seat_part``).
     """
     T_wc = obs.T_world_cam
     T_cw = np.linalg.inv(T_wc)
@@ -143,10 +155,29 @@ def ground_object_flow(
     Ms = analysis.flow.Ts_motion[frames]
     Ms_world = np.array([T_wc @ M @ T_cw for M in Ms])
     Ms_world = _level_small_tilts(Ms_world, target.centroid, cfg.motion.level_tilt_below_deg)
-    Ms_world = respect_supports(Ms_world, target.points, support)
+    Ms_world = respect_supports(Ms_world, target.points if seat is None else with_block_bottom(target.points),
+                                support)
+    if seat is not None and seats(seat):
+        Ms_world = seat_in_receptacle(Ms_world, grasp, target.points, seat)
+    seat_record = None
+    if part_seat is not None:
+        Ms_world, seat_record = seat_part(Ms_world, *part_seat)
     Ts_transport = np.array([M @ grasp.T_world_tcp for M in Ms_world])
-    record = switch_record or flow_switch_record(analysis.flow, cfg.switch.theta_max_deg, hand_flow=None)
-    return frame_path(grasp, Ts_transport, cfg, T_world_park, "object", frames, Ms, record)
+    record = switch_record or flow_switch_record(analysis.flow, cfg.switch.theta_max_deg, hand_flow=None,
+                                                 min_rotation_points=cfg.switch.min_rotation_points)
+    motion = frame_path(grasp, Ts_transport, cfg, T_world_park, "object", frames, Ms, record)
+    if (opening := release_opening(grasp, seat)) is not None:
+        motion = narrow_release(motion, opening)
+    return motion if seat_record is None else dataclasses.replace(motion, part_seat=seat_record)
+
+
+def narrow_release(motion: GroundedMotion, opening_m: float) -> GroundedMotion:
+    """``motion`` letting go with the gripper's half-opening ``opening_m`` (metres) until it parks."""
+    grip = motion.gripper.copy()
+    for k, label in enumerate(motion.labels):
+        if label in ("release", "retreat"):
+            grip[k] = min(float(grip[k]), opening_m)
+    return dataclasses.replace(motion, gripper=grip)
 
 
 def frame_path(

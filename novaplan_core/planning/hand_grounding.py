@@ -10,16 +10,22 @@ object (``anchor_arrival``) and kept off the table with its unseen bottom (``res
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import TrackingError
 from novaplan_core.grasping.top_grasp import Grasp
+from novaplan_core.perception.fmb import PerceivedPart
 from novaplan_core.perception.hand_flow import REST_NEW_AREA, HandFlowResult, new_area_ratios, rest_frame
+from novaplan_core.perception.props import PerceivedReceptacle
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject
-from novaplan_core.planning.grounding import GroundedMotion, frame_path, respect_supports
+from novaplan_core.planning.grounding import GroundedMotion, frame_path, narrow_release, respect_supports
+from novaplan_core.planning.part_seating import PartPlace, seat_part
+from novaplan_core.planning.seating import release_opening, seat_in_receptacle, seats, with_block_bottom
 from novaplan_core.types import Observation
 
 ONSET_NEW_AREA = REST_NEW_AREA
@@ -144,8 +150,13 @@ def ground_hand_flow(
     analysis: RolloutAnalysis, hand: HandFlowResult, obs: Observation, target: PerceivedObject,
     cfg: NovaPlanConfig, grasp: Grasp, switch_record: dict, *,
     T_world_park: np.ndarray | None = None, support: PerceivedObject | None = None,
+    seat: PerceivedReceptacle | None = None, part_seat: tuple[PerceivedPart, PartPlace] | None = None,
 ) -> GroundedMotion:
-    """TCP waypoints that follow the calibrated hand from the motion onset to the arrival."""
+    """TCP waypoints that follow the calibrated hand from the motion onset to the arrival.
+
+    ``seat``: the receptacle an insertion goes into (``seating.seat_in_receptacle``), if any.
+    ``part_seat``: a kit part and where it goes (``part_seating.seat_part``), if any.
+    """
     if not hand.valid:
         raise TrackingError(f"hand flow is not valid: {hand.rejection_reason}")
     T_wc = obs.T_world_cam
@@ -161,7 +172,16 @@ def ground_hand_flow(
     # and keep it off the table and the support.
     Ms_world = np.array([T @ np.linalg.inv(grasp.T_world_tcp) for T in Ts])
     Ms_world = anchor_arrival(Ms_world, analysis, obs, target)
-    Ms_world = respect_supports(Ms_world, resting_points(target.points), support)
+    pts = resting_points(target.points)
+    Ms_world = respect_supports(Ms_world, pts if seat is None else with_block_bottom(pts), support)
+    if seat is not None and seats(seat):
+        Ms_world = seat_in_receptacle(Ms_world, grasp, resting_points(target.points), seat)
+    seat_record = None
+    if part_seat is not None:
+        Ms_world, seat_record = seat_part(Ms_world, *part_seat)
     Ts = np.array([M @ grasp.T_world_tcp for M in Ms_world])
     Ms_cam = np.array([np.linalg.inv(T_wc) @ M @ T_wc for M in Ms_world])
-    return frame_path(grasp, Ts, cfg, T_world_park, "hand", frames, Ms_cam, switch_record)
+    motion = frame_path(grasp, Ts, cfg, T_world_park, "hand", frames, Ms_cam, switch_record)
+    if (opening := release_opening(grasp, seat)) is not None:
+        motion = narrow_release(motion, opening)
+    return motion if seat_record is None else dataclasses.replace(motion, part_seat=seat_record)

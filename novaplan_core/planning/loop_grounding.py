@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import mujoco
@@ -9,23 +10,28 @@ import numpy as np
 
 from novaplan_core.backends.media import encode_mp4
 from novaplan_core.errors import (
+    IKError,
     PerceptionError,
     TrackingError,
 )
 from novaplan_core.perception.can import perceive_track_object
+from novaplan_core.perception.fmb import FLAT_SPREAD_M, PerceivedPart, perceive_part
 from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
 from novaplan_core.perception.hand_frames import hand_track_from_frames
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
-from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
+from novaplan_core.perception.props import PerceivedReceptacle, perceive_receptacle, receptacle_kind
+from novaplan_core.perception.receptacle_map import ReceptacleMap
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis, analyze_rollout
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
 from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning import decisions
+from novaplan_core.planning.assembly_plan import AssemblyPlan
 from novaplan_core.planning.grasp_choice import GraspChoice, choose_grasp, operator_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
 from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
 from novaplan_core.planning.loop_base import LoopBase, scene_body
 from novaplan_core.planning.outputs import write_execution_step
+from novaplan_core.planning.part_seating import PartPlace
 from novaplan_core.planning.poke_grounding import ground_poke
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
 from novaplan_core.recording_artifacts import write_grounding
@@ -36,19 +42,39 @@ from novaplan_core.supervisor import Decision
 from novaplan_core.types import Observation, Proposal, Rollout
 
 
-def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None) -> PerceivedObject | None:
-    """What the carried object is set on: the named block, or a container's / slot's floor."""
+def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str | None,
+             receptacles: ReceptacleMap | None = None) -> tuple[PerceivedObject | None, PerceivedReceptacle | None]:
+    """What the carried object is set on: the named block, or a container's / slot's floor; and the
+    receptacle itself (its remembered pose from ``receptacles`` while a block covers it)."""
     if not target:
-        return None
+        return None, None
     if receptacle_kind(target) is None:
-        return blocks.get(colour_of(target))
-    rec = perceive_receptacle(obs, target)
+        return blocks.get(colour_of(target)), None
+    rec = receptacles.see(obs, target, blocks) if receptacles is not None else perceive_receptacle(obs, target)
     if rec is None:
         raise PerceptionError(f"the {target} is not visible in the live observation")
     floor = rec.points[rec.points[:, 2] < rec.floor_z + 0.005]
     return PerceivedObject(name=target, centroid=rec.centre, top_z=rec.floor_z, num_pixels=len(rec.points),
-                           points=floor if len(floor) else rec.points)
+                           points=floor if len(floor) else rec.points), rec
 
+
+
+def _part_seat(obs: Observation, proposal: Proposal, assembly: AssemblyPlan | None
+               ) -> tuple[PerceivedPart, PartPlace] | None:
+    """The kit part a step carries (perceived now) and where the assembly puts it, or None.
+
+    Only the offline planner's assembly branch knows a part's place; with another planner the
+    flow's end is executed as imagined.
+    """
+    if assembly is None:
+        return None
+    step = assembly.step_of(proposal)
+    place = assembly.place_for(obs, proposal) if step is not None else None
+    if step is None or place is None:
+        return None
+    part = perceive_part(obs, step.shape, step.colour)
+    # a tilted part's perceived pose is only its top's: its carry is executed as imagined
+    return None if part is None or part.tilt_spread_m >= FLAT_SPREAD_M else (part, place)
 
 
 class GroundingStage(LoopBase):
@@ -68,9 +94,12 @@ class GroundingStage(LoopBase):
         target = perceive_track_object(obs, proposal.track_object, blocks)
         if target is None:
             raise PerceptionError(f"the {proposal.track_object} is not visible in the live observation")
-        support = _support(obs, blocks, proposal.target_object)
+        # by the step's name ("purple U-shaped part", not the colour blob's "purple block"): grasping
+        # knows a kit part by its name
+        target = dataclasses.replace(target, name=proposal.track_object)
+        support, seat = _support(obs, blocks, proposal.target_object, getattr(self.planner, "receptacles", None))
         theta = self.cfg.switch.theta_max_deg
-        evaluation = object_flow_evaluation(analysis.flow, theta)
+        evaluation = object_flow_evaluation(analysis.flow, theta, self.cfg.switch.min_rotation_points)
         hand: HandFlowResult | None = None
         track: HandTrack | None = None
         simulated_hand = live.sidecar is not None and live.sidecar.get("hand_joints_world") is not None
@@ -80,7 +109,8 @@ class GroundingStage(LoopBase):
         hand_possible = simulated_hand or self.hand_backend is not None
         if poke or ((evaluation["should_switch_to_hand"] or not evaluation["valid"]) and hand_possible):
             track, hand = self._hand_flow(live, obs, analysis, proposal, chosen.seed)
-        record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None)
+        record = flow_switch_record(analysis.flow, theta, hand.record() if hand is not None else None,
+                                    min_rotation_points=self.cfg.switch.min_rotation_points)
         if not poke:  # the operator may override the switch (a push is hand flow by definition)
             d = self._decide(decisions.flow_request(step, chosen.rollout_id, record, hand_possible=hand_possible))
             if d.action == "force_hand":
@@ -131,12 +161,13 @@ class GroundingStage(LoopBase):
         choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
                               seed=chosen.seed, proposer=self.grasp_proposer)
         choice = self._review_grasp(step, choice, x_ref, contact)
+        part_seat = _part_seat(obs, proposal, getattr(self.planner, "assembly", None))
         if use is not None:
             grounded = ground_hand_flow(analysis, use, obs, target, self.cfg, choice.grasp, record,
-                                        T_world_park=park, support=support)
+                                        T_world_park=park, support=support, seat=seat, part_seat=part_seat)
         else:
             grounded = ground_object_flow(analysis, obs, target, self.cfg, choice.grasp, T_world_park=park,
-                                          support=support, switch_record=record)
+                                          support=support, switch_record=record, seat=seat, part_seat=part_seat)
         self.log.event("grasp", step, method=choice.method, index=choice.index, T_world_tcp=choice.grasp.T_world_tcp,
                        width_m=choice.grasp.width_m, score=choice.grasp.confidence,
                        filters=choice.selection.counts if choice.selection is not None else None)
@@ -148,7 +179,7 @@ class GroundingStage(LoopBase):
             {"flow_source": grounded.flow_source, "flow_switch": grounded.switch_record,
              "hand_flow": hand.record() if hand is not None else None,
              "depth_calibration": analysis.calibration.__dict__, "object_motion": analysis.flow.record(),
-             "grasp_T_world_tcp": grounded.grasp.T_world_tcp},
+             "grasp_T_world_tcp": grounded.grasp.T_world_tcp, "part_seat": grounded.part_seat},
             flow_image=analysis.flow_image, Ts_world_tcp=grounded.Ts_world_tcp,
             points_world=transform_points(obs.T_world_cam, pts), colors=obs.rgb[uv[:, 1], uv[:, 0]],
             hand_flow=hand, hand_track=track, grasp_choice=choice, analysis=analysis,
@@ -183,7 +214,15 @@ class GroundingStage(LoopBase):
         return choice
 
     def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
-        traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
+        try:
+            traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
+        except IKError:
+            if grounded.labels[-1] != "park":
+                raise
+            # the retreat to park, straight in Cartesian space, can cross an IK branch flip from a
+            # turned wrist: go home in joint space instead (the safety check below covers the sweep)
+            traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion,
+                                         q_last=HOME_QPOS)
         ignore = [scene_body(proposal.track_object)]
         if proposal.target_object:
             ignore.append(scene_body(proposal.target_object))

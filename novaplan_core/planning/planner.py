@@ -23,7 +23,8 @@ from novaplan_core.backends.schemas import FINISH_ACTION, schema_for
 from novaplan_core.config import PlannerConfig
 from novaplan_core.errors import BackendPayloadError, ConfigError, PerceptionError
 from novaplan_core.perception.pointcloud import project
-from novaplan_core.perception.props import perceive_receptacle
+from novaplan_core.perception.props import receptacle_kind
+from novaplan_core.perception.receptacle_map import ReceptacleMap
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks, perceive_object
 from novaplan_core.perception.segmentation import colour_mask, colour_of
@@ -271,6 +272,8 @@ class OfflinePlanner:
         self.cfg = cfg or PlannerConfig()
         self.receptacle_goal = placement_goal(self.goal)
         """Block -> container/slot pairs when the goal puts blocks into things (else a stacking goal)."""
+        self.receptacles = ReceptacleMap()
+        """The receptacles' poses from their last clear views: a block over one hides its outline."""
         self.can = None if self.receptacle_goal else pour_goal(self.goal)
         """The watering can to pour with, when the goal is watering."""
         self.drawers = [] if self.receptacle_goal or self.can else drawer_goal(self.goal)
@@ -290,7 +293,7 @@ class OfflinePlanner:
         done: list[Placement] = []
         pending: list[Placement] = []
         for p in self.receptacle_goal:
-            b, r = blocks.get(colour_of(p.block)), perceive_receptacle(obs, p.into)
+            b, r = blocks.get(colour_of(p.block)), self.receptacles.see(obs, p.into, blocks)
             (done if b is not None and r is not None and is_inside(b, r) else pending).append(p)
         return done, pending, blocks
 
@@ -338,7 +341,8 @@ class OfflinePlanner:
             reply = {"phase": "finishing", "dependency_analysis": "every placement is seen done", "valid_objects": [],
                      "proposals": [{"action": FINISH_ACTION, "track_object": "none", "reasoning": "all placed"}]}
             return postprocess_proposals(reply, n, history=history, carried=constraint_context, done=in_place)
-        moves = [p for p in pending if colour_of(p.block) in blocks and perceive_receptacle(obs, p.into) is not None]
+        moves = [p for p in pending
+                 if colour_of(p.block) in blocks and self.receptacles.see(obs, p.into, blocks) is not None]
         if not moves:
             raise PerceptionError(f"cannot see the block and the receptacle of any pending placement (next: "
                                   f"{pending[0].block} into the {pending[0].into}); blocks seen: {sorted(blocks)}")
@@ -463,16 +467,25 @@ class OfflinePlanner:
                 raise ConfigError(f"candidate {c.candidate_id}: the offline ranker needs its rollout and start "
                                   "observation, got " + ("no rollout" if c.rollout is None else "no start"))
             scene = scenes.setdefault(id(c.start), perceive_blocks(c.start))
-            s = self.refine(score_rollout(c.rollout, c.analysis, c.start, scene, error=c.error), c.rollout,
-                            c.analysis, c.start)
+            s = self.refine(score_rollout(c.rollout, c.analysis, c.start, scene, error=c.error,
+                                          receptacles=self.receptacles), c.rollout, c.analysis, c.start)
             out.append(dataclasses.replace(s, rollout_id=c.candidate_id))
         return out
 
     def refine(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, start: Observation) -> Score:
         """The rubric's score with the task's own result check where the rubric has none (an FMB socket).
 
-        The loop scores each rollout as it arrives with the rubric and then asks this.
+        The loop scores each rollout as it arrives with the rubric (live views only) and then asks
+        this. Into a receptacle a block covers in ``start`` (one wedged on a slot's rim), the rubric
+        is run again against the receptacle's remembered pose (``ReceptacleMap``).
         """
+        target = rollout.proposal.target_object
+        if analysis is not None and target is not None and receptacle_kind(target) is not None:
+            blocks = perceive_blocks(start)
+            self.receptacles.see(start, target, blocks)
+            if self.receptacles.remembered(target):
+                return score_rollout(rollout, analysis, start, blocks, receptacles=self.receptacles)
+            return score
         if self.assembly is None or analysis is None:
             return score
         return self.assembly.rescore(score, rollout.proposal, start, rollout.frames[-1], analysis.depth_metric[-1])

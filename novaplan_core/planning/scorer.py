@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
+from novaplan_core.perception.receptacle_map import ReceptacleMap
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
 from novaplan_core.perception.rollout_checks import (
     CONTACT_RADIUS_M,
@@ -101,16 +102,21 @@ floor (the walls hide its lower part; on a block or the table it is about half).
 
 
 def intended_destination(proposal: Proposal, scene: dict[str, PerceivedObject],
-                         obs: Observation | None = None) -> np.ndarray | None:
+                         obs: Observation | None = None, receptacles: ReceptacleMap | None = None,
+                         ) -> np.ndarray | None:
     """Where the tracked object's visible-surface centroid should end up (world), if a target is named.
 
     On a block: one block height above the target's visible surface. Into a container or a
-    slot (``obs`` needed to see it): over the opening's centre, resting on its floor.
+    slot (``obs`` needed to see it): over the opening's centre, resting on its floor; with
+    ``receptacles``, its remembered pose while a block covers it (``ReceptacleMap.see``).
     """
     if proposal.target_object is None:
         return None
     if receptacle_kind(proposal.target_object) is not None:
-        rec = perceive_receptacle(obs, proposal.target_object) if obs is not None else None
+        if obs is None:
+            return None
+        rec = (receptacles.see(obs, proposal.target_object, scene) if receptacles is not None
+               else perceive_receptacle(obs, proposal.target_object))
         if rec is None:
             return None
         return rec.centre + np.array([0.0, 0.0, RECEPTACLE_SURFACE_HEIGHT * BLOCK_SIZE])
@@ -194,9 +200,13 @@ def _visibility_factor(share: float) -> float:
 
 def score_rollout(
     rollout: Rollout, analysis: RolloutAnalysis | None, obs: Observation, scene: dict[str, PerceivedObject],
-    error: str | None = None,
+    error: str | None = None, receptacles: ReceptacleMap | None = None,
 ) -> Score:
-    """Score one rollout; ``analysis`` is None when grounding failed with ``error``."""
+    """Score one rollout; ``analysis`` is None when grounding failed with ``error``.
+
+    ``receptacles``: the episode's remembered receptacle poses, for the intended place while a block
+    covers the receptacle (``intended_destination``); None reads the live view only.
+    """
     rid = rollout.rollout_id
     if analysis is None:
         return Score(rid, 0.1, False, f"physics: could not be grounded ({error})", "physics")
@@ -291,7 +301,7 @@ def score_rollout(
     if judged and contact < MIN_CONTACT_SHARE:
         return Score(rid, 0.1, False, f"physics: the object moves with no hand touching it "
                      f"(contact in {contact * 100:.0f}% of {judged} transport frames)", "physics", details)
-    dest = intended_destination(rollout.proposal, scene, obs)
+    dest = intended_destination(rollout.proposal, scene, obs, receptacles)
     if dest is None:
         return Score(rid, 0.3, True, "result: moved, but no target to check against", None, details)
     want = dest - p0
