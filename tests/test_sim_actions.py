@@ -574,3 +574,18 @@ def test_pour_and_insertion_failure_modes(tabletop):
     r = tabletop.run(insert, "red block", flaw="large_rotation")
     yaw = np.degrees(np.unwrap(np.asarray(r.sidecar["object_yaw_rad"])))
     assert np.abs(np.diff(yaw)).max() > 45.0
+
+
+def test_a_rolled_cube_is_levelled_onto_the_face_that_is_up_not_turned_back():
+    """A block lying on a side face, tipped 7 deg, is set down on that face: the least rotation (7 deg)
+    that makes one of its axes vertical, not the 90 deg roll back onto its original bottom."""
+    from novaplan_core.sim.action_scripts import level_cube
+    from novaplan_core.sim.imagined_motion import rot
+
+    R = rot([0.0, 0.0, 1.0], 0.4) @ rot([1.0, 0.0, 0.0], np.radians(97.0))
+    L = level_cube(R)
+    assert np.max(np.abs(L.T @ np.array([0.0, 0.0, 1.0]))) == pytest.approx(1.0, abs=1e-9)  # a face is up
+    angle = np.degrees(np.arccos(np.clip((np.trace(L.T @ R) - 1.0) / 2.0, -1.0, 1.0)))
+    assert angle == pytest.approx(7.0, abs=1e-6)
+    flat = rot([0.0, 0.0, 1.0], 0.4)
+    assert np.allclose(level_cube(flat), flat)

@@ -251,9 +251,11 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
                ) -> tuple[np.ndarray, float]:
     """Where a pick-and-place puts ``name``: on/in ``target`` (or back where it was), and the placement noise."""
     T0 = q.pose(name)
-    yaw0 = yaw_of(T0[:3, :3])
+    cube = q.scene.object_kinds.get(name) == "block"
+    R0 = level_cube(T0[:3, :3]) if cube else T0[:3, :3]
+    yaw0 = yaw_of(R0)
     if target is None:
-        return pose_T(T0[:3, 3], rot([0, 0, 1], yaw0)), PLACE_NOISE_M
+        return pose_T(T0[:3, 3], rot([0, 0, 1], yaw0) if not cube else R0), PLACE_NOISE_M
     kind = q.scene.object_kinds[target]
     T_t = q.pose(target)
     noise = PLACE_NOISE_M
@@ -288,8 +290,22 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
         yaw += rng.normal(0.0, np.radians(1.5))
     elif kind in ("block", "u", "bar", "arch", "can", "slot", "fmb_base", "pot"):
         yaw = yaw0 + rng.normal(0.0, np.radians(3.0))
-    R = rot([0, 0, 1], yaw)
+    # a cube that rolled onto another face is set down on that face (its faces look alike): only the turn
+    R = rot([0, 0, 1], yaw - yaw0) @ R0 if cube else rot([0, 0, 1], yaw)
     return pose_T(np.array([xy[0], xy[1], 0.0]), R), noise
+
+
+def level_cube(R: np.ndarray) -> np.ndarray:
+    """``R`` turned by the least rotation that brings the cube face nearest the top flat (a cube's pose
+    resting on whichever face is up), world frame."""
+    up = R.T @ np.array([0.0, 0.0, 1.0])  # world up in the body frame
+    k = int(np.argmax(np.abs(up)))
+    axis_world = R[:, k] * np.sign(up[k])  # the body axis nearest world up
+    c = np.cross(axis_world, [0.0, 0.0, 1.0])
+    s_, cos = float(np.linalg.norm(c)), float(np.clip(axis_world[2], -1.0, 1.0))
+    if s_ < 1e-12:
+        return R.copy()
+    return rot(c / s_, float(np.arctan2(s_, cos))) @ R
 
 
 P = TypeVar("P")
