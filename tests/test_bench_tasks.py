@@ -24,6 +24,13 @@ def test_summary_counts_per_step_success_and_recoveries():
         summarise([], 3)
 
 
+def test_a_shorter_finished_episode_counts_as_done_at_the_later_steps():
+    short_done = {**_ep(2, True), "steps_total": 2}
+    short_failed = {**_ep(1, False), "steps_total": 2}
+    s = summarise([short_done, short_failed, {**_ep(3, True), "steps_total": 3}], steps_total=3)
+    assert s["step_success"] == pytest.approx([1.0, 2 / 3, 2 / 3])
+
+
 def test_the_figure_is_a_png_with_one_line_per_task(tmp_path):
     tasks = {"a": summarise([_ep(3, True)], 3), "b": summarise([_ep(1, False)], 3)}
     path = draw_step_success(tasks, tmp_path / "fig.png", "test")

@@ -20,15 +20,22 @@ from novaplan_core.errors import ConfigError
 
 
 def summarise(task_results: Sequence[dict], steps_total: int) -> dict:
-    """One task's entry of the benchmark JSON from its episodes' ``EpisodeResult.to_json()``."""
+    """One task's entry of the benchmark JSON from its episodes' ``EpisodeResult.to_json()``.
+
+    ``step_success[k - 1]`` is the fraction of episodes with step k done; an episode whose own
+    ``steps_total`` is below k (a search that found the block in the first drawer) counts when it
+    did all of its steps. ``steps_total`` is the longest episode's.
+    """
     n = len(task_results)
     if n == 0:
         raise ConfigError("a task needs at least one trial to summarise")
     done = np.array([r["steps_completed"] for r in task_results])
+    # an episode with fewer steps (the block in the first drawer searched) that finished has done them all
+    own = np.array([r.get("steps_total", steps_total) for r in task_results])
     executed = sum(max(1, r.get("executed_steps", 0)) for r in task_results)
     return {
         "success_rate": float(np.mean([r["success"] for r in task_results])),
-        "step_success": [float(np.mean(done >= k)) for k in range(1, steps_total + 1)],
+        "step_success": [float(np.mean(done >= np.minimum(k, own))) for k in range(1, steps_total + 1)],
         "recoveries_triggered": int(sum(r["recoveries"] for r in task_results)),
         "recoveries_succeeded": int(sum(r.get("recoveries_succeeded", 0) for r in task_results)),
         "wall_s_per_step": round(float(sum(r["wall_s"] for r in task_results) / executed), 2),
@@ -91,7 +98,7 @@ def run_tasks_benchmark(
         world = None
         for k in range(trials):
             task = make_task(name, seed + k)
-            steps_total = task.steps_total
+            steps_total = max(steps_total, task.steps_total)
             world = world_for(task, seed + k, world)
             say(f"{name}: trial {k + 1}/{trials} (seed {seed + k})")
 
