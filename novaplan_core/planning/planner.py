@@ -70,6 +70,7 @@ from novaplan_core.planning.prompts import (
 from novaplan_core.planning.rule_planner import RulePlanner, action_text, stack_height
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.verification import VERIFY_TOP_TOLERANCE_M, Verdict, verify_step
+from novaplan_core.sim.video_model import asks_alignment
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 PROPOSAL_RETRIES = 1
@@ -253,6 +254,14 @@ def _image_direction(d: np.ndarray) -> tuple[str, str, str]:
     minor_share = min(abs(du), abs(dv)) / max(abs(du), abs(dv), 1e-9)
     text = major[0] + (f", slightly {minor[1]}" if minor_share > DIAGONAL_SHARE else "")
     return text, major[2], major[3]
+
+
+def _relevel(proposal: Proposal) -> str:
+    """The step's action again, asking to set the object down square to its target: a block that fell
+    or tipped is turned back flat on the way, and the rollout ranking must not read that turn as unasked."""
+    if not proposal.target_object or asks_alignment(proposal.action):
+        return proposal.action
+    return f"{proposal.action.rstrip('. ')}, and set it down square to the {proposal.target_object}."
 
 
 class OfflinePlanner:
@@ -539,13 +548,14 @@ class OfflinePlanner:
                if analysis is not None else None)
         if top is not None and got.top_z - top > VERIFY_TOP_TOLERANCE_M:
             # tilted on a rim or jammed: a sideways push cannot level it; lift it and set it in again
-            return RecoveryPlan("grasp", proposal.action, summary + f"; its top stands {(got.top_z - top) * 100:.1f} "
+            return RecoveryPlan("grasp", _relevel(proposal), summary + f"; its top stands {(got.top_z - top) * 100:.1f} "
                                 "cm higher than planned", "it is tilted or jammed, not just off its place: a "
                                 "sideways push cannot level it, re-grasp it and set it in again")
         if abs(dz) > NUDGE_Z_TOL_M or dxy > NUDGE_MAX_M:
             why = ("it is not at the planned height (fell or tipped)" if abs(dz) > NUDGE_Z_TOL_M
                    else f"it is more than {NUDGE_MAX_M * 100:.0f} cm away")
-            return RecoveryPlan("grasp", proposal.action, summary, f"{why}; a push cannot fix that, re-grasp")
+            return RecoveryPlan("grasp", _relevel(proposal) if abs(dz) > NUDGE_Z_TOL_M else proposal.action, summary,
+                                f"{why}; a push cannot fix that, re-grasp")
         T_cam_world = np.linalg.inv(current.T_world_cam)
         pts = (T_cam_world @ np.c_[np.stack([got.centroid, want]), np.ones(2)].T).T[:, :3]
         c_px, t_px = project(pts, current.intrinsics)
