@@ -7,6 +7,7 @@ anywhere ends the episode with its log intact and an ``error`` event.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import traceback
@@ -191,6 +192,10 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self._emit("recovery_mode", step, record, plan=plan, annotated=plan.annotated)
         self.progress(f"step {step}: recovery attempt {attempt}: {plan.mode} ({plan.why_this_mode})")
         if plan.mode != "non_prehensile":
+            # a normal step again, in the recovery's words when it reworded the failed step (set a fallen
+            # block down square: the turn back is asked for)
+            if plan.action != failed_proposal.action and regular.track_object == failed_proposal.track_object:
+                return dataclasses.replace(regular, action=plan.action)
             return regular
         return Proposal(
             action=plan.action, track_object=failed_proposal.track_object, target_object=failed_proposal.target_object,
