@@ -166,3 +166,20 @@ def test_the_assembly_places_each_step_where_the_board_has_its_socket(fmb_scene)
         period = 2 * np.pi / place.turns
         d = (place.yaw_rad - yaw) % period
         assert np.degrees(min(d, period - d)) < 2.0
+
+
+def test_the_carry_turn_follows_the_motion_past_a_half_turn():
+    """190 deg in 41 frames reads 190 (not -170); with the camera turned about its axis the same."""
+    from novaplan_core.planning.loop_grounding import _carry_turn_rad
+
+    def motion(a):
+        M = np.eye(4)
+        M[:3, :3] = _rot_z(a)
+        return M
+
+    Ts = np.array([motion(a) for a in np.linspace(0.0, np.radians(190.0), 41)])
+    assert np.degrees(_carry_turn_rad(Ts, np.eye(4))) == pytest.approx(190.0, abs=1e-9)
+    assert np.degrees(_carry_turn_rad(Ts[::-1], np.eye(4))) == pytest.approx(-190.0, abs=1e-9)
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = _rot_z(0.7)
+    assert np.degrees(_carry_turn_rad(Ts, T_wc)) == pytest.approx(190.0, abs=1e-9)

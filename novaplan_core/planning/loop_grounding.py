@@ -59,6 +59,26 @@ def _support(obs: Observation, blocks: dict[str, PerceivedObject], target: str |
 
 
 
+WRIST_CENTRE_TURN_RAD = np.radians(60.0)
+"""A carry that turns the object by at least this about the vertical picks its grasp yaw so the wrist
+(joint 7) is mid-range halfway through the turn, not at the grasp (a U turned back 180 deg would
+otherwise run the wrist into its limit), radians."""
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _carry_turn_rad(Ts_motion: np.ndarray, T_world_cam: np.ndarray) -> float:
+    """Net turn of the object's tracked motion about the world vertical, following it frame by frame
+    (a half turn keeps its sign), radians."""
+    R_wc = T_world_cam[:3, :3]
+    Rs = [R_wc @ M[:3, :3] @ R_wc.T for M in Ts_motion if np.all(np.isfinite(M))]
+    yaws = [float(np.arctan2(R[1, 0], R[0, 0])) for R in Rs]
+    return float(np.unwrap(yaws)[-1] - yaws[0]) if len(yaws) >= 2 else 0.0
+
+
 def _part_seat(obs: Observation, proposal: Proposal, assembly: AssemblyPlan | None
                ) -> tuple[PerceivedPart, PartPlace] | None:
     """The kit part a step carries (perceived now) and where the assembly puts it, or None.
@@ -158,6 +178,9 @@ class GroundingStage(LoopBase):
             return analysis, grounded
         use = hand if selected == "hand" else None
         contact = contact_points_world(use, obs.T_world_cam, motion_onset(analysis, use)) if use is not None else None
+        turn = _carry_turn_rad(analysis.flow.Ts_motion, obs.T_world_cam) if use is None and analysis.flow.valid else 0.0
+        if abs(turn) >= WRIST_CENTRE_TURN_RAD:  # the wrist turns with the object: mid-range halfway through
+            x_ref = _rot_z(-0.5 * turn) @ x_ref
         choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
                               seed=chosen.seed, proposer=self.grasp_proposer)
         choice = self._review_grasp(step, choice, x_ref, contact)
