@@ -6,7 +6,7 @@
   way: its friction drops and the fingers loosen to the open stroke, and it falls.
 - ``misplace``: after the step has settled, the object is knocked off its place: when it
   was set on a support it is left 2-3 cm off centre on it (a push can fix that); else it
-  lands on the table 5-8 cm away.
+  lands 5-8 cm away, on the table or on whatever is there (a part knocked onto its board).
 - ``jam``: after the step has settled, the object is left tilted with one edge resting
   on the rim of what it was placed on (a part caught on a socket edge); physics then
   keeps it there or lets it settle. A push (non-prehensile poke) can seat it.
@@ -147,7 +147,9 @@ class Injector:
                 w.data.qpos[adr:adr + 3] = new
                 if not on_support:
                     w.data.qpos[adr + 3:adr + 7] = [np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]
-                record = {"failure": "misplace", "body": body, "moved_m": float(np.linalg.norm(new[:2] - p[:2]))}
+                raised = self._clear_overlap(body, adr)  # knocked onto a board or a block: it lands on top
+                record = {"failure": "misplace", "body": body, "moved_m": float(np.linalg.norm(new[:2] - p[:2])),
+                          "raised_m": raised}
             else:  # jam: tilted on the support's rim
                 axis_ang = self.rng.uniform(0, 2 * np.pi)
                 tilt = np.radians(JAM_TILT_DEG)
@@ -169,8 +171,8 @@ class Injector:
 
     # -- helpers ------------------------------------------------------------------------------
     def _clear_overlap(self, body: str, adr: int) -> float:
-        """Raise ``body`` until it no longer sinks into anything (a part set tilted in its socket would
-        overlap the socket's walls and be thrown out by the contact); returns the rise, metres."""
+        """Raise ``body`` until it no longer sinks into anything (a part set tilted in its socket, or knocked
+        over its board, would overlap it and be thrown out by the contact); returns the rise, metres."""
         w = self.world
         bid = mujoco.mj_name2id(w.model, mujoco.mjtObj.mjOBJ_BODY, body)
         raised = 0.0
