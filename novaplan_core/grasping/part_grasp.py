@@ -23,9 +23,10 @@ import numpy as np
 
 from novaplan_core.config import GraspConfig
 from novaplan_core.errors import GraspError
+from novaplan_core.geometry.rotations import rot_z
 from novaplan_core.grasping.grasp_set import GraspSet, frames_from_axes
 from novaplan_core.grasping.gripper_model import collision_free
-from novaplan_core.perception.fmb import PerceivedPart
+from novaplan_core.perception.fmb import PART_SHAPE_WORDS, PerceivedPart
 from novaplan_core.sim.props import PART_BOXES, PART_GRASP_FACE
 
 OFFSETS_M = (0.0, -0.01, 0.01, -0.02, 0.02)
@@ -35,13 +36,12 @@ CONFIDENCE_DROP_PER_M = 10.0
 """S_conf falls linearly by this per metre off the middle (0.8 at 2 cm)."""
 CAD_SAMPLE_M = 0.002
 """Spacing of the points filling the part's CAD boxes for the open-jaw check, metres."""
-_SHAPES = {"u": r"u-shaped(?: part| piece| block)?|u (?:part|piece)", "bar": r"bar", "arch": r"arch"}
 
 
 def part_shape_of(name: str) -> str | None:
     """The kit shape a track object's name refers to ("purple U-shaped part" -> "u"), or None."""
     low = name.lower()
-    for shape, words in _SHAPES.items():
+    for shape, words in PART_SHAPE_WORDS.items():
         if re.search(rf"\b(?:{words})\b", low):
             return shape
     return None
@@ -54,8 +54,7 @@ def _top_above_centre(shape: str) -> float:
 
 def cad_points(shape: str, origin: np.ndarray, yaw_rad: float, step_m: float = CAD_SAMPLE_M) -> np.ndarray:
     """(N, 3) points filling the kit part's CAD boxes with its body frame at ``origin`` turned by ``yaw_rad``, metres."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R = rot_z(yaw_rad)
     out = []
     for centre, half in PART_BOXES[shape]:
         axes = [np.arange(centre[i] - half[i], centre[i] + half[i] + 1e-9, step_m) for i in range(3)]

@@ -43,6 +43,8 @@ SHAPE_MATCH_M = 0.008
 """A hole matches a socket footprint when both outline sides are within this of it, metres."""
 ARCH_LEG_SPACING_M = 0.06
 """Centre distance of the arch's two legs (``PART_BOXES['arch']``), metres; pairs leg holes."""
+PART_SHAPE_WORDS = {"u": r"u-shaped(?: part| piece| block)?|u(?: part| piece)", "bar": r"bar", "arch": r"arch"}
+"""Regular expressions of the words that name each part shape in a goal or a track object's name."""
 FLAT_SPREAD_M = 0.008
 """A part lies flat when its top band's height spread (``PerceivedPart.tilt_spread_m``) is below this,
 metres (a 20 deg tilt spreads 15-30 mm); the pose of a part that does not is only its top's."""
@@ -264,5 +266,5 @@ def yaw_gap_deg(a_rad: float, b_rad: float, turns: int) -> float:
     return float(np.degrees(min(d, period - d)))
 
 
-__all__ = ["FLAT_SPREAD_M", "PART_HEIGHTS_M", "PerceivedBoard", "PerceivedPart", "PerceivedSocket", "perceive_board", "perceive_part",
+__all__ = ["FLAT_SPREAD_M", "PART_HEIGHTS_M", "PART_SHAPE_WORDS", "PerceivedBoard", "PerceivedPart", "PerceivedSocket", "perceive_board", "perceive_part",
            "yaw_gap_deg"]

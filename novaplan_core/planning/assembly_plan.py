@@ -29,6 +29,7 @@ from novaplan_core.errors import ConfigError, PerceptionError
 from novaplan_core.perception.fmb import (
     FLAT_SPREAD_M,
     PART_HEIGHTS_M,
+    PART_SHAPE_WORDS,
     PerceivedBoard,
     PerceivedPart,
     perceive_board,
@@ -67,7 +68,7 @@ controllable), metres."""
 TURNS = {"u": 1, "bar": 2, "arch": 2}
 """Turns about z that map each part onto its socket footprint."""
 _COLOURS = "|".join(HSV_RANGES)
-_SHAPE_WORDS = {"u": r"u-shaped(?: part| piece| block)?|u(?: part| piece)", "bar": r"bar", "arch": r"arch"}
+_SHAPE_WORDS = PART_SHAPE_WORDS
 _PART = re.compile(rf"\b({_COLOURS})\s+(?:{'|'.join(f'(?P<{k}>{v})' for k, v in _SHAPE_WORDS.items())})\b")
 _BOARD = re.compile(rf"\b({_COLOURS})\s+(?:fmb\s+)?(?:board|base|fixture)\b")
 _ACROSS = re.compile(r"\b(across|on top of|rest(?:s|ing)? on|bridg\w*|over the (?:two )?arms)\b")

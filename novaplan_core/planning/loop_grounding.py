@@ -14,6 +14,7 @@ from novaplan_core.errors import (
     PerceptionError,
     TrackingError,
 )
+from novaplan_core.geometry.rotations import rot_z
 from novaplan_core.perception.can import perceive_track_object
 from novaplan_core.perception.fmb import FLAT_SPREAD_M, PerceivedPart, perceive_part
 from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
@@ -63,11 +64,6 @@ WRIST_CENTRE_TURN_RAD = np.radians(60.0)
 """A carry that turns the object by at least this about the vertical picks its grasp yaw so the wrist
 (joint 7) is mid-range halfway through the turn, not at the grasp (a U turned back 180 deg would
 otherwise run the wrist into its limit), radians."""
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _carry_turn_rad(Ts_motion: np.ndarray, T_world_cam: np.ndarray) -> float:
@@ -180,7 +176,7 @@ class GroundingStage(LoopBase):
         contact = contact_points_world(use, obs.T_world_cam, motion_onset(analysis, use)) if use is not None else None
         turn = _carry_turn_rad(analysis.flow.Ts_motion, obs.T_world_cam) if use is None and analysis.flow.valid else 0.0
         if abs(turn) >= WRIST_CENTRE_TURN_RAD:  # the wrist turns with the object: mid-range halfway through
-            x_ref = _rot_z(-0.5 * turn) @ x_ref
+            x_ref = rot_z(-0.5 * turn) @ x_ref
         choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
                               seed=chosen.seed, proposer=self.grasp_proposer)
         choice = self._review_grasp(step, choice, x_ref, contact)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from novaplan_core.geometry.rotations import rot_z
 from novaplan_core.perception.fmb import PerceivedPart
 from novaplan_core.sim.props import PART_BOXES, part_bottom
 
@@ -48,11 +49,6 @@ class PartPlace:
     """Turns about z that map the part onto the place (1: the U, 2: bar and arch)."""
     floor_z: float
     """Height the part's lowest point rests at, world frame, metres."""
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def part_origin(part: PerceivedPart) -> np.ndarray:
@@ -90,7 +86,7 @@ def seat_part(Ms_world: np.ndarray, part: PerceivedPart, place: PartPlace) -> tu
     yaw_end = float(np.arctan2(x_end[1], x_end[0]))
     period = 2 * np.pi / place.turns
     gap = float((place.yaw_rad - yaw_end + period / 2) % period - period / 2)
-    R_new = _rot_z(yaw_end + gap - part.yaw_rad)  # level: a turn about world z from the part's start
+    R_new = rot_z(yaw_end + gap - part.yaw_rad)  # level: a turn about world z from the part's start
     record.update(seated=True, turn_deg=float(np.degrees(gap)), end_z_error_m=float(
         end[2] - (place.floor_z + SEAT_CLEARANCE_M - part_bottom(part.shape))))
     want = np.array([place.xy[0], place.xy[1], place.floor_z + SEAT_CLEARANCE_M - part_bottom(part.shape)])

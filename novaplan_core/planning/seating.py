@@ -30,6 +30,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from novaplan_core.geometry.rotations import rot_z
 from novaplan_core.grasping.top_grasp import Grasp
 from novaplan_core.perception.props import PerceivedReceptacle, receptacle_kind
 from novaplan_core.sim.scene import BLOCK_SIZE
@@ -67,11 +68,6 @@ SQUARE_TURN_RAD = np.pi / 2
 def _wrap(a: float, period: float) -> float:
     """``a`` wrapped into [-period / 2, period / 2)."""
     return float((a + period / 2) % period - period / 2)
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def top_face(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -180,7 +176,7 @@ def seat_in_receptacle(
     x_grasp = grasp.T_world_tcp[:3, 0]
     yaw_grasp = float(np.arctan2(x_grasp[1], x_grasp[0]))
     yaw_new = yaw_end + _wrap(receptacle.yaw_rad - yaw_end, SQUARE_TURN_RAD)
-    R_new = _rot_z(yaw_new - yaw_grasp)  # level: the object's motion is a turn about world z only
+    R_new = rot_z(yaw_new - yaw_grasp)  # level: the object's motion is a turn about world z only
     # height: the block's bottom (one edge below its top face) just above the opening's floor
     want = np.array([receptacle.centre[0], receptacle.centre[1],
                      receptacle.floor_z + SEAT_CLEARANCE_M + BLOCK_SIZE])
@@ -197,7 +193,7 @@ def seat_in_receptacle(
             R, p = R_new, want + np.array([0.0, 0.0, max(0.0, float(path[k, 2] - end[2]))])
         else:  # the transfer: turned and shifted toward the seated pose, at the flow's height
             w = float(np.clip(np.linalg.norm(path[k, :2] - path[0, :2]) / max(travel, 1e-9), 0.0, 1.0))
-            R = _rot_z(w * turn) @ Ms_world[k, :3, :3]  # a turn about the vertical: no corner dips
+            R = rot_z(w * turn) @ Ms_world[k, :3, :3]  # a turn about the vertical: no corner dips
             p = path[k] + w * t_fix
         out[k, :3, :3] = R
         out[k, :3, 3] = p - R @ c_hand
