@@ -589,3 +589,28 @@ def test_a_rolled_cube_is_levelled_onto_the_face_that_is_up_not_turned_back():
     assert angle == pytest.approx(7.0, abs=1e-6)
     flat = rot([0.0, 0.0, 1.0], 0.4)
     assert np.allclose(level_cube(flat), flat)
+
+
+def test_a_block_is_squared_on_a_rolled_block_below_by_the_least_turn():
+    """The block below rolled onto a side face and sits turned 70 deg. The carried block is squared on
+    it by the smallest turn, -20 deg (a quarter turn maps a cube onto itself), not spun the full 70 deg."""
+    from novaplan_core.geometry.rotations import rot_z
+    from novaplan_core.sim.imagined_motion import mat_of, rot, yaw_of
+    from novaplan_core.sim.video_model import _quat_of
+
+    world = SimWorld(4)
+    layout = {}
+    for name in world.scene.block_qpos_adr:
+        adr = world.scene.block_qpos_adr[name]
+        layout[name] = world.data.qpos[adr:adr + 3].copy()
+    rolled = rot_z(np.radians(70.0)) @ rot([1.0, 0.0, 0.0], np.pi / 2)
+    layout["block_red"] = np.array([*layout["block_red"][:2], HALF, *_quat_of(rolled)])
+    world.reset(4, layout)
+    r = SimVideoModel(world, FlawRates.none(), resolution=RES).generate(world.copy_data(), Proposal(
+        action="Reach to the blue block, grasp it from the top, lift it, move it above the red block, "
+               "center it, and lower until seated.", track_object="blue block", target_object="red block"),
+        seed=5, num_frames=20)
+    yaw = np.degrees(np.unwrap(np.asarray(r.sidecar["object_yaw_rad"])))
+    red_yaw = np.degrees(yaw_of(mat_of(world.block_pose("block_red")[1])))
+    assert abs(yaw[-1] - yaw[0]) < 30.0
+    assert abs(((yaw[-1] - red_yaw) + 45.0) % 90.0 - 45.0) < 10.0

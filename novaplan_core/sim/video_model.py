@@ -32,6 +32,7 @@ import numpy as np
 
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.action_scripts import (
+    level_cube,
     place_goal,
     script_carry,
     script_drawer,
@@ -67,6 +68,7 @@ from novaplan_core.sim.imagined_motion import (
     pose_T,
     rot,
     tilt_deg,
+    wrap,
     yaw_of,
 )
 from novaplan_core.sim.props import PROP_COLORS
@@ -137,8 +139,11 @@ def _interp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     return a + (b - a) * float(_min_jerk(np.array(s)))
 
 
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+def _quat_of(R: np.ndarray) -> np.ndarray:
+    """wxyz quaternion of a rotation matrix."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
+    return q
 
 
 def _extra_rng(seed: int) -> np.random.Generator:
@@ -430,13 +435,17 @@ class SimVideoModel:
         mujoco.mj_forward(self.world.model, d)
         adr = scene.block_qpos_adr[body]
         p_start = d.qpos[adr:adr + 3].copy()
-        q_start = d.qpos[adr + 3:adr + 7].copy()
-        yaw0 = 2.0 * np.arctan2(q_start[3], q_start[0])
+        # A cube's faces look alike: its pose is the one resting on the face that is up (a cube that
+        # rolled over is carried on that face), and its yaw is that pose's heading.
+        R0 = level_cube(mat_of(d.qpos[adr + 3:adr + 7]))
+        yaw0 = yaw_of(R0)
         if target is not None:
             tadr = scene.block_qpos_adr[f"block_{target}"]
             p_goal = d.qpos[tadr:tadr + 3] + np.array([0.0, 0.0, BLOCK_SIZE])
-            t_q = d.qpos[tadr + 3:tadr + 7]
-            yaw_goal = 2.0 * np.arctan2(t_q[3], t_q[0]) + rng.normal(0.0, np.radians(3))
+            # squared on the block below by the smallest turn (a quarter turn maps a cube onto itself)
+            yt = yaw_of(level_cube(mat_of(d.qpos[tadr + 3:tadr + 7])))
+            yaw_goal = yaw0 + min((wrap(yt + k * np.pi / 2 - yaw0) for k in range(4)), key=abs) \
+                + rng.normal(0.0, np.radians(3))
         else:
             p_goal = p_start + np.array([0.0, 0.0, 0.0])
             yaw_goal = yaw0
@@ -459,8 +468,8 @@ class SimVideoModel:
                 moved = str(rng.choice(others))
                 adr = scene.block_qpos_adr[f"block_{moved}"]
                 p_start = d.qpos[adr:adr + 3].copy()
-                q_start = d.qpos[adr + 3:adr + 7].copy()
-                yaw0 = 2.0 * np.arctan2(q_start[3], q_start[0])
+                R0 = level_cube(mat_of(d.qpos[adr + 3:adr + 7]))
+                yaw0 = yaw_of(R0)
             else:
                 flaw = label_flaw = None
         if flaw != "wrong_placement":
@@ -567,7 +576,8 @@ class SimVideoModel:
                 hand_T[k] = self._hand_pose_for(grasp_pts[k], scale, hand_yaw)
         extra = _extra_rng(seed)
         fr = {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release}
-        poses = np.array([[*obj_pos[k], *_yaw_quat(obj_yaw[k])] for k in range(T)])
+        quats = np.array([_quat_of(rot([0.0, 0.0, 1.0], obj_yaw[k] - yaw0) @ R0) for k in range(T)])
+        poses = np.concatenate([obj_pos, quats], axis=1)
         out_frames: list[int] = []
         if label_flaw == "hand_out_of_frame":
             hand_T, out_frames = push_hand_out_of_frame(hand_T, grips, None, scale, visible, fr, extra,
@@ -581,7 +591,7 @@ class SimVideoModel:
         for k in range(T):
             # a vanished object is moved out of the camera's view for rendering only
             d.qpos[adr:adr + 3] = obj_pos[k] if k < t_vanish else obj_pos[k] + np.array([0.0, 0.0, -5.0])
-            d.qpos[adr + 3:adr + 7] = _yaw_quat(obj_yaw[k])
+            d.qpos[adr + 3:adr + 7] = quats[k]
             mujoco.mj_kinematics(self.world.model, d)
             mujoco.mj_camlight(self.world.model, d)
             frames[k], depth_true[k] = self._render(d, _extras(hands[k], scale, new_obj, k))
