@@ -215,6 +215,29 @@ def test_the_last_waypoint_in_joint_space_ends_at_q_last(kin):
         plan_joint_trajectory(kin, np.array([T, park]), np.full(2, OPEN), HOME_QPOS, CFG, q_last=np.full(7, 9.0))
 
 
+def test_an_approach_in_joint_space_avoids_the_flip_of_a_straight_one(kin):
+    """A grasp turned -176 deg and tilted 12.5 deg: the straight Cartesian approach from home flips the
+    wrist; the approach in joint space reaches the pre-grasp (each joint between its start and end
+    values) and the straight descent then ends on the grasp."""
+    from novaplan_core.sim.imagined_motion import rot
+
+    R = rot([np.cos(np.radians(-151.7)), np.sin(np.radians(-151.7)), 0.0], np.radians(12.5)) \
+        @ rot([0.0, 0.0, 1.0], np.radians(-176.4)) @ kin.fk(HOME_QPOS)[:3, :3]
+    G = np.eye(4)
+    G[:3, :3], G[:3, 3] = R, [0.528, -0.136, 0.079]
+    pre = G.copy()
+    pre[:3, 3] -= 0.1 * R[:, 2]
+    with pytest.raises(IKError, match="branch flip on the way to waypoint 0"):
+        plan_joint_trajectory(kin, np.array([pre, G]), np.full(2, OPEN), HOME_QPOS, CFG)
+    tr = plan_joint_trajectory(kin, np.array([pre, G]), np.full(2, OPEN), HOME_QPOS, CFG, approach_in_joint_space=True)
+    assert np.linalg.norm(tr.Ts_world_tcp[-1, :3, 3] - G[:3, 3]) < 1e-4
+    assert pose_error(tr.Ts_world_tcp[-1], G)[1] < 1e-3
+    at_pre = int(np.argmin(np.linalg.norm(tr.Ts_world_tcp[:, :3, 3] - pre[:3, 3], axis=1)))
+    approach = tr.q[:at_pre + 1]
+    lo, hi = np.minimum(HOME_QPOS, approach[-1]) - 2e-3, np.maximum(HOME_QPOS, approach[-1]) + 2e-3
+    assert np.all(approach >= lo) and np.all(approach <= hi)
+
+
 def test_hold_and_validation(kin):
     h = hold(HOME_QPOS, OPEN, 0.5, kin=kin)
     assert h.duration == pytest.approx(0.5) and np.allclose(h.qd, 0.0)
@@ -302,6 +325,31 @@ def test_safety_flags_joint_and_velocity_limits(scene, kin, data):
     fast = JointTrajectory(times=fast.times, q=fast.q, qd=qd, gripper=fast.gripper, Ts_world_tcp=fast.Ts_world_tcp)
     rep = check_trajectory(scene, kin, fast, CFG, base_data=data)
     assert rep.violations == ("t=0.050s: fr3_joint1 |qd|=3.000 rad/s exceeds limit 2.62 rad/s",)
+
+
+def test_held_block_may_stay_as_deep_as_it_rests_but_not_be_pushed_deeper(scene, kin, data):
+    """A block that rests pressed 1.5 mm into the table (as the simulator can leave a fallen one) is
+    grasped and lifted: accepted. Pushed 2 mm further down while held: flagged, naming the depths."""
+    from novaplan_core.robot.safety import CarriedObject
+    from novaplan_core.sim.scene import BLOCK_SIZE
+
+    p = np.array([0.6, -0.35, BLOCK_SIZE / 2 - 0.0015])
+    d = mujoco.MjData(scene.model)
+    scene_mod.reset_data(scene, d, {**CLEAR_BLOCKS, "block_green": p})
+    mujoco.mj_forward(scene.model, d)
+
+    def lift(dip_m: float) -> JointTrajectory:
+        wps = np.array([_down(kin, p + [0, 0, 0.12]), _down(kin, p), _down(kin, p),
+                        _down(kin, p - [0, 0, dip_m]), _down(kin, p + [0, 0, 0.12])])
+        return plan_joint_trajectory(kin, wps, np.array([OPEN, OPEN, 0.0, 0.0, 0.0]), HOME_QPOS, CFG)
+
+    T_obj = np.eye(4)
+    T_obj[:3, 3] = p
+    held = CarriedObject(body="block_green", T_tcp_obj=np.linalg.inv(_down(kin, p)) @ T_obj)
+    rep = check_trajectory(scene, kin, lift(0.0), CFG, base_data=d, ignore_bodies=["block_green"], carried=held)
+    assert rep.ok, rep.violations
+    rep = check_trajectory(scene, kin, lift(0.002), CFG, base_data=d, ignore_bodies=["block_green"], carried=held)
+    assert any("carried block_green <-> table" in v and "allowed 2.5 mm" in v for v in rep.violations), rep.violations
 
 
 def test_safety_passes_and_ignores_bodies(scene, kin, data):

@@ -21,7 +21,6 @@ from novaplan_core.perception.pointcloud import depth_to_points, transform_point
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.planning.grounding import GRIPPER_OPEN
-from novaplan_core.robot.ik import solve_ik
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import plan_joint_trajectory
 from novaplan_core.types import Observation
@@ -69,15 +68,18 @@ def _path_reachable(kin: Fr3Kinematics, T: np.ndarray, lift: np.ndarray, q0: np.
                     cfg: NovaPlanConfig) -> np.ndarray | None:
     """``T`` or its half turn about the approach, whichever the arm reaches from ``q0`` without a wrist flip.
 
-    A side approach to a handle is far from the start pose; the planner refuses a path on which a
-    joint jumps more than 0.5 rad between samples, so the approach itself is planned here.
+    The planner refuses a path on which a joint jumps more than 0.5 rad between samples (a side
+    approach to a handle, a tilted grasp near the base), so the approach and the straight descent
+    are planned here, as the motion planner will: the approach straight, else in joint space.
     """
     for T_try in (T, T @ _HALF_TURN):
-        try:
-            plan_joint_trajectory(kin, np.array([T_try @ lift, T_try]), np.full(2, GRIPPER_OPEN), q0, cfg.motion)
-        except IKError:
-            continue
-        return T_try
+        for joint_approach in (False, True):
+            try:
+                plan_joint_trajectory(kin, np.array([T_try @ lift, T_try]), np.full(2, GRIPPER_OPEN), q0, cfg.motion,
+                                      approach_in_joint_space=joint_approach)
+            except IKError:
+                continue
+            return T_try
     return None
 
 
@@ -146,17 +148,10 @@ def choose_grasp(
     for idx in _try_order(sel, handle_count, cands.widths_m, stroke_limit):
         g = cands.grasp(int(idx))
         T = _wrist_friendly(g.T_world_tcp, x_ref)
-        if idx < handle_count:
-            reached = _path_reachable(kin, T, lift, obs.q, cfg)
-            if reached is None:
-                continue
-            T = reached
-        else:
-            try:
-                q = solve_ik(kin, T @ lift, obs.q, cfg.motion)  # pre-grasp, back along the approach
-                solve_ik(kin, T, q, cfg.motion)
-            except IKError:
-                continue
+        reached = _path_reachable(kin, T, lift, obs.q, cfg)
+        if reached is None:
+            continue
+        T = reached
         return GraspChoice(
             grasp=Grasp(T_world_tcp=T, width_m=g.width_m, confidence=float(sel.scores[idx])),
             candidates=cands, selection=sel, method="hand_guided" if contact_points is not None else "proposer",

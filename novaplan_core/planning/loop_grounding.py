@@ -233,15 +233,23 @@ class GroundingStage(LoopBase):
         return choice
 
     def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
-        try:
-            traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion)
-        except IKError:
-            if grounded.labels[-1] != "park":
-                raise
-            # the retreat to park, straight in Cartesian space, can cross an IK branch flip from a
-            # turned wrist: go home in joint space instead (the safety check below covers the sweep)
-            traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q, self.cfg.motion,
-                                         q_last=HOME_QPOS)
+        # Straight Cartesian segments first. The two free-space ends can cross an IK branch flip from a
+        # turned wrist: then the approach from the current pose to the first waypoint, and the retreat
+        # to park, go in joint space instead (the safety check below covers the swept arm).
+        variants = [(False, None), (True, None)]
+        if grounded.labels[-1] == "park":
+            variants += [(False, HOME_QPOS), (True, HOME_QPOS)]
+        first_error: IKError | None = None
+        for approach_joint, q_last in variants:
+            try:
+                traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q,
+                                             self.cfg.motion, q_last=q_last, approach_in_joint_space=approach_joint)
+                break
+            except IKError as e:
+                first_error = first_error or e
+        else:
+            assert first_error is not None
+            raise first_error
         ignore = [scene_body(proposal.track_object)]
         if proposal.target_object:
             ignore.append(scene_body(proposal.target_object))

@@ -120,6 +120,19 @@ class CarriedObject:
     """Penetration into the support accepted while setting down (perception error), metres."""
 
 
+def _resting_depths(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> dict[int, float]:
+    """Per other geom, the deepest penetration (m) of ``body`` in the state ``data`` as it stands (the
+    object at rest before it is grasped)."""
+    mujoco.mj_forward(model, data)
+    out: dict[int, float] = {}
+    for c in data.contact[: data.ncon]:
+        b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
+        if body in (b1, b2) and c.dist < 0.0:
+            og = int(c.geom2 if b1 == body else c.geom1)
+            out[og] = max(out.get(og, 0.0), float(-c.dist))
+    return out
+
+
 def check_trajectory(
     scene: SceneModel,
     kin: Fr3Kinematics,
@@ -198,6 +211,7 @@ def _collisions(
     if base_data is not None:
         scratch.qpos[:] = base_data.qpos
     scratch.qvel[:] = 0.0
+    resting = _resting_depths(model, scratch, held) if held is not None and base_data is not None else {}
     fromto = np.zeros(6)
     min_clear = CLEARANCE_MAX_M
     for k in idx:
@@ -219,12 +233,14 @@ def _collisions(
             if holding and carried is not None and held in (b1, b2):
                 other_b = b2 if b1 == held else b1
                 tol = carried.support_tolerance_m if other_b == support_id else carried.tolerance_m
+                og = c.geom2 if b1 == held else c.geom1
+                # what the object already presses into where it rests is the world's doing, not the robot's
+                tol += resting.get(og, 0.0)
                 if other_b in robot or -c.dist <= tol:
                     continue
-                og = c.geom2 if b1 == held else c.geom1
                 other = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, og) or model.body(other_b).name
                 out.add(f"held-{og}", f"t={t:.3f}s: carried {carried.body} <-> {other} "
-                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {tol * 1e3:.0f} mm)")
+                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {tol * 1e3:.1f} mm)")
                 continue
             if (b1 in robot) == (b2 in robot):
                 continue  # environment-environment, or robot self-contact

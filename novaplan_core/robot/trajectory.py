@@ -202,6 +202,7 @@ def plan_joint_trajectory(
     cfg: MotionConfig,
     *,
     q_last: np.ndarray | None = None,
+    approach_in_joint_space: bool = False,
 ) -> JointTrajectory:
     """Plan a timed joint trajectory through TCP waypoints, starting at rest at q_start.
 
@@ -217,6 +218,9 @@ def plan_joint_trajectory(
             in joint space from the one before: a retreat to park from a turned wrist, straight in
             Cartesian space, can pass a pose where the IK flips branch. The last TCP waypoint
             is then ignored (give its FK); the safety check still covers the swept arm.
+        approach_in_joint_space: reach the first waypoint (a pre-grasp pose in free space) in joint
+            space from q_start, at its IK solution nearest q_start, instead of straight in Cartesian
+            space, which from a far-turned wrist can pass a singular pose where the IK flips branch.
 
     Returns:
         The resampled trajectory (``SAMPLE_RATE_HZ``), at rest at both ends.
@@ -257,6 +261,8 @@ def plan_joint_trajectory(
         steps: list[tuple[np.ndarray | None, np.ndarray]]
         if q_last is not None and i == len(poses) - 2:
             steps = [(qk, kin.fk(qk)) for qk in _joint_segment(q, q_last)]
+        elif approach_in_joint_space and i == 0:
+            steps = [(qk, kin.fk(qk)) for qk in _joint_segment(q, solve_ik(kin, poses[1], q, cfg))]
         else:
             steps = [(None, T) for T in _interpolate_segment(poses[i], poses[i + 1])]
         for q_fixed, T in steps:
