@@ -171,3 +171,23 @@ def test_one_autonomous_step_and_the_critic_agrees_with_the_ground_truth(tmp_pat
     assert next(e for e in events if e["kind"] == "proposal")["track_object"] == "purple U-shaped part"
     verdict = next(e for e in events if e["kind"] == "verified")
     assert verdict["success"] == part_seated(world, U, BASE)
+
+
+@pytest.mark.parametrize("tilt_deg", [-35.0, 35.0])
+def test_a_tilted_u_is_seen_with_its_yaw_known_modulo_a_half_turn(tilt_deg):
+    """A U tilted 35 deg about its long side shows only a strip of its top, so which side is its base is
+    not known: flagged, and the yaw is right modulo 180 deg. Lying flat, it is known all the way round."""
+    from novaplan_core.sim.imagined_motion import rot
+    from novaplan_core.sim.video_model import _quat_of
+
+    world = make_world(FmbAssembly(0), 0)
+    adr = world.scene.free_qpos_adr[U]
+    p0 = world.data.qpos[adr:adr + 3].copy()
+    yaw = np.radians(100.0)
+    got = perceive_part(world.observe(), "u", "purple")
+    assert not got.yaw_ambiguous
+    R = rot([0.0, 0.0, 1.0], yaw) @ rot([1.0, 0.0, 0.0], np.radians(tilt_deg))
+    _put(world, U, np.array([*(p0 + [0.0, 0.0, 0.03]), *_quat_of(R)]))
+    got = perceive_part(world.observe(), "u", "purple")
+    assert got.yaw_ambiguous
+    assert yaw_gap_deg(got.yaw_rad, yaw, 2) < 3.0

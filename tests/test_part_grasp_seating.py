@@ -121,6 +121,21 @@ def test_a_carry_ending_near_the_socket_ends_seated_flat_and_square():
     assert out[0] == pytest.approx(Ms[0], abs=1e-12)
 
 
+def test_a_u_whose_base_cannot_be_seen_is_squared_by_the_smaller_turn():
+    """A U seen as a strip of top (tilted) reads 180 deg reversed, say: the seat turns it by the smaller
+    correction (mod 180 deg), 8 deg, and not by 172 deg; a U seen whole is turned all the way round."""
+    import dataclasses
+
+    place = PartPlace(np.array([0.45, 0.05]), 0.0, 1, 0.025)
+    strip = dataclasses.replace(_part("u", yaw_deg=188.0), yaw_ambiguous=True)
+    Ms = _carry(strip, (0.452, 0.05), 0.0, 0.0, 0.1)
+    _, record = seat_part(Ms, strip, place)
+    assert record["seated"] and record["turn_deg"] == pytest.approx(-8.0, abs=1e-6)
+    whole = _part("u", yaw_deg=188.0)
+    _, record = seat_part(_carry(whole, (0.452, 0.05), 0.0, 0.0, 0.1), whole, place)
+    assert abs(record["turn_deg"]) == pytest.approx(172.0, abs=1e-6)
+
+
 def test_a_carry_ending_elsewhere_is_left_as_imagined():
     part = _part("u")
     place = PartPlace(np.array([0.45, 0.05]), 0.0, 1, 0.025)

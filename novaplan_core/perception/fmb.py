@@ -48,6 +48,9 @@ PART_SHAPE_WORDS = {"u": r"u-shaped(?: part| piece| block)?|u(?: part| piece)", 
 FLAT_SPREAD_M = 0.008
 """A part lies flat when its top band's height spread (``PerceivedPart.tilt_spread_m``) is below this,
 metres (a 20 deg tilt spreads 15-30 mm); the pose of a part that does not is only its top's."""
+U_OUTLINE_SHARE = 0.7
+"""A U's top outline narrower than this share of its footprint (on either side) is a strip of it, not
+its whole top: too little to tell its base from its open side."""
 PART_HEIGHTS_M = {s: max(c[2] + h[2] for c, h in boxes) - min(c[2] - h[2] for c, h in boxes)
                   for s, boxes in PART_BOXES.items()}
 """Height of each part shape from its lowest to its highest point, metres."""
@@ -96,6 +99,9 @@ class PerceivedPart:
     tilt_spread_m: float
     """Spread (90th - 10th percentile) of the top band's heights across it; a tilted part's is large."""
     points: np.ndarray
+    yaw_ambiguous: bool = False
+    """A U whose base and open side the top face cannot tell apart (tilted, or only a strip of its top
+    in view): its yaw is known modulo 180 deg only."""
 
 
 def _rect(xy: np.ndarray) -> tuple[np.ndarray, float, tuple[float, float]]:
@@ -253,10 +259,15 @@ def perceive_part(obs: Observation, shape: str, colour: str) -> PerceivedPart | 
     # the height spread of the whole upper part is what a tilt raises
     upper = pts[pts[:, 2] > top_z - 0.02]
     spread = max(spread, float(np.percentile(upper[:, 2], 95) - np.percentile(upper[:, 2], 50)) - TOP_BAND_M)
+    # a part standing on an edge shows a strip of top and reaches higher above its lowest point than it is tall
+    spread = max(spread, float(np.percentile(pts[:, 2], 99) - np.percentile(pts[:, 2], 1)) - PART_HEIGHTS_M[shape])
+    ambiguous = False
     if shape == "u":
         yaw = _u_yaw(top[:, :2], centre, yaw)
+        full = _footprint_size("u")
+        ambiguous = spread >= FLAT_SPREAD_M or min(size[0] / full[0], size[1] / full[1]) < U_OUTLINE_SHARE
     return PerceivedPart(shape=shape, centre=np.array([centre[0], centre[1], top_z]), yaw_rad=float(yaw),
-                         size=size, top_z=top_z, tilt_spread_m=spread, points=pts)
+                         size=size, top_z=top_z, tilt_spread_m=spread, points=pts, yaw_ambiguous=ambiguous)
 
 
 def yaw_gap_deg(a_rad: float, b_rad: float, turns: int) -> float:

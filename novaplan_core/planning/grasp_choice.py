@@ -135,7 +135,8 @@ def choose_grasp(
     shape = part_shape_of(obj.name)
     if extra_candidates is None and shape is not None:
         part = perceive_part(obs, shape, colour_of(obj.name))
-        if part is not None and part.tilt_spread_m < FLAT_SPREAD_M:  # the kit's pose of a part lying flat
+        # the kit's pose of a part lying flat, whose turn is known (not a U seen as a strip of top)
+        if part is not None and part.tilt_spread_m < FLAT_SPREAD_M and not part.yaw_ambiguous:
             extra_candidates = propose_part_grasps(part, cfg.grasp)
     handle_count = 0 if extra_candidates is None else len(extra_candidates)
     if extra_candidates is not None and handle_count:
