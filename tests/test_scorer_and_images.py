@@ -1,5 +1,7 @@
 """The geometric scorer follows the paper's hierarchy on rollouts with known flaws."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,7 @@ from novaplan_core.perception.rollout_analysis import analyze_rollout
 from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.planning.images import CYAN, YELLOW, grid_image
 from novaplan_core.planning.scorer import score_rollout
-from novaplan_core.sim.video_model import FlawRates
+from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from tests.helpers import stacking_proposal, world_and_video
 
 
@@ -39,6 +41,34 @@ def test_misplaced_or_incomplete_scores_at_most_02(flaw):
     assert r.sidecar["flaw"] == flaw
     assert s.score <= 0.2 and not s.success
     assert s.failed_check in ("motion", "result")
+
+
+def test_a_short_correction_needs_only_part_of_its_length():
+    """The blue block rests on the red one 1.6 cm off centre. A push that centres it moves it ~1.6 cm, less
+    than the 2 cm a move needs elsewhere, and passes; a rollout in which it stays put still fails the target."""
+    from novaplan_core.sim.scene import BLOCK_SIZE
+    from novaplan_core.types import Proposal
+
+    world, video = world_and_video(seed=2)
+    red = world.block_pose("block_red")[0]
+    layout = {n: world.block_pose(n)[0] for n in world.scene.block_qpos_adr}
+    layout["block_blue"] = red + np.array([-0.016, 0.0, BLOCK_SIZE])
+    world.reset(2, layout)
+    obs = world.observe()
+    goal = world.copy_data().qpos.copy()
+    adr = world.scene.block_qpos_adr["block_blue"]
+    goal[adr:adr + 2] = red[:2]
+    push = Proposal(action="Push the blue block with the index finger toward the camera until the blue block "
+                           "sits centred on the red block.", track_object="blue block", target_object="red block",
+                    mode="non_prehensile", contact_finger="index")
+    scene = perceive_blocks(obs)
+    r = video.generate(world.copy_data(), push, seed=11, target_state=goal)
+    s = score_rollout(r, analyze_rollout(r, obs, NovaPlanConfig()), obs, scene)
+    assert s.success and 0.01 < s.details["moved_m"] < 0.02, (s.reason, s.details)
+    r = SimVideoModel(world, FlawRates.only("no_motion")).generate(world.copy_data(), push, seed=11, target_state=goal)
+    s = score_rollout(r, analyze_rollout(r, obs, NovaPlanConfig()), obs, scene)
+    assert not s.success and s.failed_check == "target", s.reason
+    assert re.search(r"needs (0\.[5-9]|1\.[0-9]) cm", s.reason), s.reason  # half the way, not 2 cm
 
 
 def test_grid_image_layout():

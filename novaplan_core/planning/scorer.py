@@ -43,7 +43,11 @@ from novaplan_core.sim.video_model import asks_alignment, requested_turn_deg
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 MIN_OBJECT_MOTION_M = 0.02
-"""The tracked object must move at least this far, metres."""
+"""The tracked object must move at least this far, metres (less for a short correction, below)."""
+SHORT_MOTION_SHARE = 0.5
+"""A move toward an intended place nearer than 4 cm needs only this share of the distance to it."""
+MIN_SHORT_MOTION_M = 0.005
+"""However near the intended place, the object must move at least this far, metres."""
 OTHER_OBJECT_NEW_AREA = 0.3
 """Another object's final mask having this fraction of its initial area in new places means it moved."""
 TELEPORT_STEP_M = 0.06
@@ -258,8 +262,13 @@ def score_rollout(
         appeared = (m1 & ~grown).sum() / max(1, m0.sum())
         if appeared > OTHER_OBJECT_NEW_AREA:
             return Score(rid, 0.0, False, f"target: the {colour} block moved instead", "target")
-    if moved < MIN_OBJECT_MOTION_M:
-        return Score(rid, 0.0, False, f"target: the {tracked_colour} block did not move ({moved * 100:.1f} cm)", "target")
+    dest = intended_destination(rollout.proposal, scene, obs, receptacles)
+    # a short correction (a push of a block resting 2 cm off its place) needs only part of its length
+    need = MIN_OBJECT_MOTION_M if dest is None else min(
+        MIN_OBJECT_MOTION_M, max(MIN_SHORT_MOTION_M, SHORT_MOTION_SHARE * float(np.linalg.norm((dest - p0)[:2]))))
+    if moved < need:
+        return Score(rid, 0.0, False, f"target: the {tracked_colour} block did not move ({moved * 100:.1f} cm; "
+                     f"needs {need * 100:.1f} cm)", "target")
     d0 = analysis.depth_metric[0][analysis.masks[0]]
     d0 = d0[np.isfinite(d0) & (d0 > 0)]
     px_per_m = K.fx / (float(np.median(d0)) if len(d0) else float(np.linalg.norm(p0 - T_wc[:3, 3])))
@@ -301,7 +310,6 @@ def score_rollout(
     if judged and contact < MIN_CONTACT_SHARE:
         return Score(rid, 0.1, False, f"physics: the object moves with no hand touching it "
                      f"(contact in {contact * 100:.0f}% of {judged} transport frames)", "physics", details)
-    dest = intended_destination(rollout.proposal, scene, obs, receptacles)
     if dest is None:
         return Score(rid, 0.3, True, "result: moved, but no target to check against", None, details)
     want = dest - p0
