@@ -43,28 +43,32 @@ def test_misplaced_or_incomplete_scores_at_most_02(flaw):
     assert s.failed_check in ("motion", "result")
 
 
-def test_a_short_correction_needs_only_part_of_its_length():
-    """The blue block rests on the red one 1.6 cm off centre. A push that centres it moves it ~1.6 cm, less
-    than the 2 cm a move needs elsewhere, and passes; a rollout in which it stays put still fails the target."""
+@pytest.mark.parametrize("off_x", [-0.016, 0.024])
+def test_a_short_correction_needs_only_part_of_its_length(off_x):
+    """The blue block rests on the red one 1.6 cm off centre away from the camera, or 2.4 cm toward it,
+    hiding a third of the red block's front. A push that centres it passes: moving it 1.6 cm is enough
+    (not the 2 cm a move needs elsewhere), and the red face it uncovers is not the red block moving. A
+    rollout in which it stays put still fails the target."""
     from novaplan_core.sim.scene import BLOCK_SIZE
     from novaplan_core.types import Proposal
 
     world, video = world_and_video(seed=2)
     red = world.block_pose("block_red")[0]
     layout = {n: world.block_pose(n)[0] for n in world.scene.block_qpos_adr}
-    layout["block_blue"] = red + np.array([-0.016, 0.0, BLOCK_SIZE])
+    layout["block_blue"] = red + np.array([off_x, 0.0, BLOCK_SIZE])
     world.reset(2, layout)
     obs = world.observe()
     goal = world.copy_data().qpos.copy()
     adr = world.scene.block_qpos_adr["block_blue"]
     goal[adr:adr + 2] = red[:2]
-    push = Proposal(action="Push the blue block with the index finger toward the camera until the blue block "
+    way = "toward" if off_x < 0 else "away from"
+    push = Proposal(action=f"Push the blue block with the index finger {way} the camera until the blue block "
                            "sits centred on the red block.", track_object="blue block", target_object="red block",
                     mode="non_prehensile", contact_finger="index")
     scene = perceive_blocks(obs)
     r = video.generate(world.copy_data(), push, seed=11, target_state=goal)
     s = score_rollout(r, analyze_rollout(r, obs, NovaPlanConfig()), obs, scene)
-    assert s.success and 0.01 < s.details["moved_m"] < 0.02, (s.reason, s.details)
+    assert s.success and 0.01 < s.details["moved_m"] < abs(off_x) + 0.005, (s.reason, s.details)
     r = SimVideoModel(world, FlawRates.only("no_motion")).generate(world.copy_data(), push, seed=11, target_state=goal)
     s = score_rollout(r, analyze_rollout(r, obs, NovaPlanConfig()), obs, scene)
     assert not s.success and s.failed_check == "target", s.reason

@@ -252,14 +252,16 @@ def score_rollout(
     finite = path[np.all(np.isfinite(path), axis=1)]
     if len(finite):
         moved = max(moved, float(np.linalg.norm(finite - path[0], axis=1).max()))
+    # where the tracked object stood in the first frame, what was behind it comes into view when it moves
+    uncovered = cv2.dilate(analysis.masks[0].astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     for colour in scene:
         if colour == tracked_colour:
             continue
         m0 = colour_mask(rollout.frames[0], colour)
         m1 = colour_mask(rollout.frames[-1], colour)
-        # Occlusion only removes pixels; an object that moved shows up where it was not.
+        # Occlusion only removes pixels; an object that moved shows up where it was not (and was not hidden).
         grown = cv2.dilate(m0.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        appeared = (m1 & ~grown).sum() / max(1, m0.sum())
+        appeared = (m1 & ~grown & ~uncovered).sum() / max(1, m0.sum())
         if appeared > OTHER_OBJECT_NEW_AREA:
             return Score(rid, 0.0, False, f"target: the {colour} block moved instead", "target")
     dest = intended_destination(rollout.proposal, scene, obs, receptacles)
