@@ -623,6 +623,21 @@ def _observe(world: SimWorld, **blocks: list[float]) -> Observation:
     return world.observe()
 
 
+def test_offline_recovery_re_grasps_instead_of_pushing_on_a_stack_of_two():
+    """The green block rests 2.4 cm off centre on the blue block, which stands on the red one: pushed there,
+    its support rocks, so the recovery re-grasps it instead."""
+    world = SimWorld(0)
+    stack = {"blue": [0.5, 0.0, 3 * H]}
+    obs = _observe(world, **stack)
+    proposal = stacking_proposal("green", "blue")
+    rollout = SimVideoModel(world, FlawRates.none()).generate(world.copy_data(), proposal, seed=3)
+    target = StepTarget(rollout.frames[-1], analyze_rollout(rollout, obs, NovaPlanConfig()))
+    planner = OfflinePlanner(GOAL)
+    off = _observe(world, **stack, green=[0.524, 0.0, 5 * H])
+    plan = planner.recovery_mode(off, target, proposal)
+    assert plan.mode == "grasp" and "stack of two" in plan.why_this_mode, plan.why_this_mode
+
+
 def test_offline_structure_and_ordered_proposals(scene):
     world, obs, *_ = scene
     planner = OfflinePlanner(GOAL)

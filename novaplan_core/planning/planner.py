@@ -79,6 +79,11 @@ NUDGE_MAX_M = 0.04
 """Offline recovery: a block off its target by at most this, horizontally, is pushed back; farther is re-grasped, metres."""
 NUDGE_Z_TOL_M = 0.015
 """... and only when it rests at the target height within this (else it fell or tipped), metres."""
+NUDGE_MAX_BASE_Z_M = 0.06
+"""... and only when it rests lower than this (its lowest visible point, metres above the table): on the
+table or on one block. Higher, its support stands on another block and rocks under the push: a 22 mm
+push of the third of three blocks moved it 2-12 mm in each of 5 directions (the second of two: 10-23 mm),
+so it is re-grasped instead."""
 NUDGE_MIN_PX = 2.0
 """... and only when the target is at least this far away in the image (else the push has no direction), pixels."""
 NUDGE_FINGER = "index"
@@ -556,6 +561,9 @@ class OfflinePlanner:
                    else f"it is more than {NUDGE_MAX_M * 100:.0f} cm away")
             return RecoveryPlan("grasp", _relevel(proposal) if abs(dz) > NUDGE_Z_TOL_M else proposal.action, summary,
                                 f"{why}; a push cannot fix that, re-grasp")
+        if float(np.percentile(got.points[:, 2], 2)) > NUDGE_MAX_BASE_Z_M:
+            return RecoveryPlan("grasp", proposal.action, summary, "it rests on a stack of two or more, which rocks "
+                                "under a push; re-grasp it and set it down again")
         T_cam_world = np.linalg.inv(current.T_world_cam)
         pts = (T_cam_world @ np.c_[np.stack([got.centroid, want]), np.ones(2)].T).T[:, :3]
         c_px, t_px = project(pts, current.intrinsics)
