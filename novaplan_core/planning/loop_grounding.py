@@ -161,7 +161,9 @@ class GroundingStage(LoopBase):
             shift = None
             c0 = analysis.object_surface_centroid(0, obs.T_world_cam, obs.intrinsics)
             c1 = analysis.object_surface_centroid(len(analysis.masks) - 1, obs.T_world_cam, obs.intrinsics)
-            if analysis.flow.valid and c0 is not None and c1 is not None:
+            # the object's own shift over the video (its visible surface at rest, before and after) is a
+            # steadier push length than the fingertip's travel, which runs on after the contact ends
+            if c0 is not None and c1 is not None:
                 shift = c1 - c0
             grounded = ground_poke(hand, obs, target, self.cfg, record, T_world_park=park, x_ref=x_ref,
                                    object_shift=shift)

@@ -73,9 +73,9 @@ def ground_poke(hand: HandFlowResult, obs: Observation, target: PerceivedObject,
     Args:
         x_ref: preferred world direction of the tool x axis (the pads are symmetric, so the
             yaw is chosen of the two that keeps the wrist nearer it); None: no preference.
-        object_shift: (3,) the object's displacement over the video from its (valid) object
-            flow, world frame: when given, the push's direction and length (what the video
-            shows the object do); else the contact fingertip's travel.
+        object_shift: (3,) the object's displacement over the video (its visible surface in the
+            first and last frames), world frame: when given, the push's direction and length (what
+            the video shows the object do); else the contact fingertip's travel.
 
     Raises:
         TrackingError: invalid or non-push hand flow, or no object points to push.
