@@ -46,6 +46,7 @@ from novaplan_core.planning.loop_base import (  # noqa: F401  (re-exported: the 
 from novaplan_core.planning.loop_candidates import CandidateStage, _Candidates
 from novaplan_core.planning.loop_grounding import GroundingStage
 from novaplan_core.planning.planner import OfflinePlanner, Planner, StepTarget
+from novaplan_core.planning.postprocess import RecoveryPlan
 from novaplan_core.planning.strategic import plan_strategic
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.recording_artifacts import write_observation
@@ -59,6 +60,22 @@ from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
 from novaplan_core.tasks.base import Task
 from novaplan_core.types import Observation, Proposal
+
+
+def regrasp_proposal(plan: RecoveryPlan, failed: Proposal, regular: Proposal, attempt: int) -> Proposal:
+    """The step a grasp recovery runs: a normal step again, toward the failed step's target.
+
+    ``regular`` is the planner's proposal from the current view. When it is for the failed step's object
+    it is run, in the recovery's words if they reword the failed step (set a fallen block down square: the
+    turn back is asked for). When the planner moved on to another object (it reads the step as done,
+    its perceived stacking being looser than the critic's check), the failed step is done again.
+    """
+    if regular.track_object != failed.track_object:
+        return dataclasses.replace(failed, action=plan.action,
+                                   reasoning=f"recovery attempt {attempt}: {plan.discrepancy_summary}")
+    if plan.action != failed.action:
+        return dataclasses.replace(regular, action=plan.action)
+    return regular
 
 
 class EpisodeRunner(CandidateStage, GroundingStage):
@@ -192,11 +209,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self._emit("recovery_mode", step, record, plan=plan, annotated=plan.annotated)
         self.progress(f"step {step}: recovery attempt {attempt}: {plan.mode} ({plan.why_this_mode})")
         if plan.mode != "non_prehensile":
-            # a normal step again, in the recovery's words when it reworded the failed step (set a fallen
-            # block down square: the turn back is asked for)
-            if plan.action != failed_proposal.action and regular.track_object == failed_proposal.track_object:
-                return dataclasses.replace(regular, action=plan.action)
-            return regular
+            return regrasp_proposal(plan, failed_proposal, regular, attempt)
         return Proposal(
             action=plan.action, track_object=failed_proposal.track_object, target_object=failed_proposal.target_object,
             reasoning=f"recovery attempt {attempt}: {plan.discrepancy_summary}", mode="non_prehensile",
