@@ -121,21 +121,6 @@ def test_a_carry_ending_near_the_socket_ends_seated_flat_and_square():
     assert out[0] == pytest.approx(Ms[0], abs=1e-12)
 
 
-def test_a_u_whose_base_cannot_be_seen_is_squared_by_the_smaller_turn():
-    """A U seen as a strip of top (tilted) reads 180 deg reversed, say: the seat turns it by the smaller
-    correction (mod 180 deg), 8 deg, and not by 172 deg; a U seen whole is turned all the way round."""
-    import dataclasses
-
-    place = PartPlace(np.array([0.45, 0.05]), 0.0, 1, 0.025)
-    strip = dataclasses.replace(_part("u", yaw_deg=188.0), yaw_ambiguous=True)
-    Ms = _carry(strip, (0.452, 0.05), 0.0, 0.0, 0.1)
-    _, record = seat_part(Ms, strip, place)
-    assert record["seated"] and record["turn_deg"] == pytest.approx(-8.0, abs=1e-6)
-    whole = _part("u", yaw_deg=188.0)
-    _, record = seat_part(_carry(whole, (0.452, 0.05), 0.0, 0.0, 0.1), whole, place)
-    assert abs(record["turn_deg"]) == pytest.approx(172.0, abs=1e-6)
-
-
 def test_a_carry_ending_elsewhere_is_left_as_imagined():
     part = _part("u")
     place = PartPlace(np.array([0.45, 0.05]), 0.0, 1, 0.025)
@@ -181,6 +166,31 @@ def test_the_assembly_places_each_step_where_the_board_has_its_socket(fmb_scene)
         period = 2 * np.pi / place.turns
         d = (place.yaw_rad - yaw) % period
         assert np.degrees(min(d, period - d)) < 2.0
+
+
+def test_a_u_seen_as_a_strip_of_top_is_carried_as_imagined_not_seated():
+    """Lying flat, the U's carry is seated on its socket; tilted -35 deg (its centre and turn unknown) it
+    is not (its top band is too flat to read as tilted): the seat would be placed from a wrong origin."""
+    import mujoco
+
+    from novaplan_core.planning.loop_grounding import _part_seat
+    from novaplan_core.sim.imagined_motion import rot
+    from novaplan_core.sim.video_model import _quat_of
+    from novaplan_core.tasks.fmb_assembly import U
+
+    task = FmbAssembly(0)
+    world = make_world(task, 0)
+    plan = AssemblyPlan.from_goal(task.goal)
+    step = next(s for s in plan.steps if s.shape == "u")
+    proposal = Proposal(action="x", track_object=step.part)
+    seat = _part_seat(world.observe(), proposal, plan)
+    assert seat is not None and not seat[0].yaw_ambiguous
+    adr = world.scene.free_qpos_adr[U]
+    R = rot([0.0, 0.0, 1.0], np.radians(100.0)) @ rot([1.0, 0.0, 0.0], np.radians(-35.0))
+    world.data.qpos[adr + 2] += 0.03
+    world.data.qpos[adr + 3:adr + 7] = _quat_of(R)
+    mujoco.mj_forward(world.model, world.data)
+    assert _part_seat(world.observe(), proposal, plan) is None
 
 
 def test_the_carry_turn_follows_the_motion_past_a_half_turn():

@@ -89,8 +89,9 @@ def _part_seat(obs: Observation, proposal: Proposal, assembly: AssemblyPlan | No
     if step is None or place is None:
         return None
     part = perceive_part(obs, step.shape, step.colour)
-    # a tilted part's perceived pose is only its top's: its carry is executed as imagined
-    return None if part is None or part.tilt_spread_m >= FLAT_SPREAD_M else (part, place)
+    # a tilted part's perceived pose is only its top's (a U seen as a strip of top has neither its centre
+    # nor its turn): its carry is executed as imagined
+    return None if part is None or part.tilt_spread_m >= FLAT_SPREAD_M or part.yaw_ambiguous else (part, place)
 
 
 class GroundingStage(LoopBase):

@@ -84,9 +84,7 @@ def seat_part(Ms_world: np.ndarray, part: PerceivedPart, place: PartPlace) -> tu
         return Ms_world, record
     x_end = Ms_world[-1, :3, :3] @ np.array([np.cos(part.yaw_rad), np.sin(part.yaw_rad), 0.0])
     yaw_end = float(np.arctan2(x_end[1], x_end[0]))
-    # a U whose base and open side the camera could not tell apart is squared by the smaller turn (mod
-    # 180 deg); if that leaves it reversed, the check after the step sees it flat and asks for the rest
-    period = 2 * np.pi / (max(place.turns, 2) if part.yaw_ambiguous else place.turns)
+    period = 2 * np.pi / place.turns
     gap = float((place.yaw_rad - yaw_end + period / 2) % period - period / 2)
     R_new = rot_z(yaw_end + gap - part.yaw_rad)  # level: a turn about world z from the part's start
     record.update(seated=True, turn_deg=float(np.degrees(gap)), end_z_error_m=float(
