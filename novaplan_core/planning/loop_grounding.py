@@ -239,7 +239,7 @@ class GroundingStage(LoopBase):
         # Straight Cartesian segments first. The two free-space ends can cross an IK branch flip from a
         # turned wrist: then the approach from the current pose to the first waypoint, and the retreat
         # to park, go in joint space instead (the safety check below covers the swept arm).
-        variants = [(False, None), (True, None)]
+        variants: list[tuple[bool, np.ndarray | None]] = [(False, None), (True, None)]
         if grounded.labels[-1] == "park":
             variants += [(False, HOME_QPOS), (True, HOME_QPOS)]
         first_error: IKError | None = None
