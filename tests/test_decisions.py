@@ -209,6 +209,7 @@ def test_moved_star_moves_the_contact_of_the_generated_push(tmp_path):
 def test_bounded_recovery_pauses_for_the_operator_who_may_grant_one_more(tmp_path):
     """max 1 attempt per step: the 2nd attempt asks first (headless it would abort); granted, the episode goes on."""
     asked = []
+    verdicts = []
 
     def recovery(req):
         if req.payload["exhausted"]:
@@ -216,17 +217,21 @@ def test_bounded_recovery_pauses_for_the_operator_who_may_grant_one_more(tmp_pat
             return Decision("approve", note="test: one more")
         return None
 
-    sup = Scripted(confirm_verification=lambda req: Decision("override_failure", note="test: say it failed"),
-                   review_recovery=recovery)
+    def verification(req):
+        verdicts.append(req.step)
+        # the first step and its first re-do are declared failed; then the operator confirms
+        return Decision("override_failure", note="test: say it failed") if len(verdicts) <= 2 else None
+
+    sup = Scripted(confirm_verification=verification, review_recovery=recovery)
     base = NovaPlanConfig()
     cfg = dataclasses.replace(base, planner=dataclasses.replace(base.planner, max_recovery_attempts=1,
                                                                 rollouts_per_proposal=2))
     runner = EpisodeRunner(SimWorld(0), make_task("block_stacking", 0), sup, cfg, runs_root=tmp_path, seed=0)
     res = runner.run()
-    # every step was declared failed: attempt 1 ran unasked, attempt 2 waited for the operator's grant;
-    # the re-planned steps built the tower all the same (ground truth), so no attempt 3 was needed
+    # the first step was declared failed twice: attempt 1 (the step again) ran unasked, attempt 2 waited
+    # for the operator's grant; then the tower was built (ground truth): 3 steps and 2 re-dos executed
     assert asked == [2], (res.error, res.executed_steps)
-    assert res.executed_steps == 3 and res.error is None and res.success
+    assert res.executed_steps == 5 and res.error is None and res.success
     req = next(r for r, _ in sup.seen if r.kind == "review_recovery" and r.payload["exhausted"])
     assert req.default.action == "abort" and "1 recovery attempts used" in req.summary
 
