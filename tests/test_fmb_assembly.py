@@ -177,8 +177,8 @@ def test_one_autonomous_step_and_the_critic_agrees_with_the_ground_truth(tmp_pat
 def test_a_tilted_u_is_seen_with_its_yaw_known_modulo_a_half_turn(tilt_deg):
     """A U tilted 35 deg about its long side shows only a strip of its top, so which side is its base is
     not known: flagged, and the yaw is right modulo 180 deg. Lying flat, it is known all the way round."""
+    from novaplan_core.sim.imagined_motion import quat_of as _quat_of
     from novaplan_core.sim.imagined_motion import rot
-    from novaplan_core.sim.video_model import _quat_of
 
     world = make_world(FmbAssembly(0), 0)
     adr = world.scene.free_qpos_adr[U]

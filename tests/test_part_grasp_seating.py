@@ -174,8 +174,8 @@ def test_a_u_seen_as_a_strip_of_top_is_carried_as_imagined_not_seated():
     import mujoco
 
     from novaplan_core.planning.loop_grounding import _part_seat
+    from novaplan_core.sim.imagined_motion import quat_of as _quat_of
     from novaplan_core.sim.imagined_motion import rot
-    from novaplan_core.sim.video_model import _quat_of
     from novaplan_core.tasks.fmb_assembly import U
 
     task = FmbAssembly(0)

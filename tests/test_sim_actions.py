@@ -596,7 +596,7 @@ def test_a_block_is_squared_on_a_rolled_block_below_by_the_least_turn():
     it by the smallest turn, -20 deg (a quarter turn maps a cube onto itself), not spun the full 70 deg."""
     from novaplan_core.geometry.rotations import rot_z
     from novaplan_core.sim.imagined_motion import mat_of, rot, yaw_of
-    from novaplan_core.sim.video_model import _quat_of
+    from novaplan_core.sim.imagined_motion import quat_of as _quat_of
 
     world = SimWorld(4)
     layout = {}

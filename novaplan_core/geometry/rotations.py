@@ -11,4 +11,9 @@ def rot_z(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-__all__ = ["rot_z"]
+def wrap_period(a: float, period: float) -> float:
+    """``a`` shifted by whole periods into [-period / 2, period / 2): the smallest equivalent turn."""
+    return float((a + period / 2) % period - period / 2)
+
+
+__all__ = ["rot_z", "wrap_period"]

@@ -68,8 +68,7 @@ controllable), metres."""
 TURNS = {"u": 1, "bar": 2, "arch": 2}
 """Turns about z that map each part onto its socket footprint."""
 _COLOURS = "|".join(HSV_RANGES)
-_SHAPE_WORDS = PART_SHAPE_WORDS
-_PART = re.compile(rf"\b({_COLOURS})\s+(?:{'|'.join(f'(?P<{k}>{v})' for k, v in _SHAPE_WORDS.items())})\b")
+_PART = re.compile(rf"\b({_COLOURS})\s+(?:{'|'.join(f'(?P<{k}>{v})' for k, v in PART_SHAPE_WORDS.items())})\b")
 _BOARD = re.compile(rf"\b({_COLOURS})\s+(?:fmb\s+)?(?:board|base|fixture)\b")
 _ACROSS = re.compile(r"\b(across|on top of|rest(?:s|ing)? on|bridg\w*|over the (?:two )?arms)\b")
 _ORDERED = re.compile(r"\b(first|then|finally|after(?:wards)?|in this order|next|last)\b")
@@ -108,7 +107,7 @@ def assembly_goal(goal: str) -> tuple[str, list[AssemblyStep]] | None:
     """
     low = goal.lower()
     board = _BOARD.search(low)
-    mentions = [(m.start(), m.end(), m.group(1), next(k for k in _SHAPE_WORDS if m.group(k)))
+    mentions = [(m.start(), m.end(), m.group(1), next(k for k in PART_SHAPE_WORDS if m.group(k)))
                 for m in _PART.finditer(low)]
     if board is None or not mentions or not re.search(r"\b(socket|assembl\w*|insert)", low):
         return None

@@ -242,17 +242,16 @@ class GroundingStage(LoopBase):
         variants: list[tuple[bool, np.ndarray | None]] = [(False, None), (True, None)]
         if grounded.labels[-1] == "park":
             variants += [(False, HOME_QPOS), (True, HOME_QPOS)]
-        first_error: IKError | None = None
+        errors: list[IKError] = []
         for approach_joint, q_last in variants:
             try:
                 traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q,
                                              self.cfg.motion, q_last=q_last, approach_in_joint_space=approach_joint)
                 break
             except IKError as e:
-                first_error = first_error or e
+                errors.append(e)
         else:
-            assert first_error is not None
-            raise first_error
+            raise errors[0]  # the straight plan's reason
         ignore = [scene_body(proposal.track_object)]
         if proposal.target_object:
             ignore.append(scene_body(proposal.target_object))

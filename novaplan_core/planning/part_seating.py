@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from novaplan_core.geometry.rotations import rot_z
+from novaplan_core.geometry.rotations import rot_z, wrap_period
 from novaplan_core.perception.fmb import PerceivedPart
 from novaplan_core.sim.props import PART_BOXES, part_bottom
 
@@ -85,7 +85,7 @@ def seat_part(Ms_world: np.ndarray, part: PerceivedPart, place: PartPlace) -> tu
     x_end = Ms_world[-1, :3, :3] @ np.array([np.cos(part.yaw_rad), np.sin(part.yaw_rad), 0.0])
     yaw_end = float(np.arctan2(x_end[1], x_end[0]))
     period = 2 * np.pi / place.turns
-    gap = float((place.yaw_rad - yaw_end + period / 2) % period - period / 2)
+    gap = wrap_period(place.yaw_rad - yaw_end, period)
     R_new = rot_z(yaw_end + gap - part.yaw_rad)  # level: a turn about world z from the part's start
     record.update(seated=True, turn_deg=float(np.degrees(gap)), end_z_error_m=float(
         end[2] - (place.floor_z + SEAT_CLEARANCE_M - part_bottom(part.shape))))

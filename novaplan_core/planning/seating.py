@@ -30,7 +30,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from novaplan_core.geometry.rotations import rot_z
+from novaplan_core.geometry.rotations import rot_z, wrap_period
 from novaplan_core.grasping.top_grasp import Grasp
 from novaplan_core.perception.props import PerceivedReceptacle, receptacle_kind
 from novaplan_core.sim.scene import BLOCK_SIZE
@@ -63,11 +63,6 @@ FLAT_TOP_SHARE = 0.6
 both ways; a block tilted 10 deg or more shows a strip under 25 mm wide there."""
 SQUARE_TURN_RAD = np.pi / 2
 """A square block fits a square slot every quarter turn."""
-
-
-def _wrap(a: float, period: float) -> float:
-    """``a`` wrapped into [-period / 2, period / 2)."""
-    return float((a + period / 2) % period - period / 2)
 
 
 def top_face(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -175,7 +170,7 @@ def seat_in_receptacle(
     yaw_end = float(np.arctan2(x_end[1], x_end[0]))
     x_grasp = grasp.T_world_tcp[:3, 0]
     yaw_grasp = float(np.arctan2(x_grasp[1], x_grasp[0]))
-    yaw_new = yaw_end + _wrap(receptacle.yaw_rad - yaw_end, SQUARE_TURN_RAD)
+    yaw_new = yaw_end + wrap_period(receptacle.yaw_rad - yaw_end, SQUARE_TURN_RAD)
     R_new = rot_z(yaw_new - yaw_grasp)  # level: the object's motion is a turn about world z only
     # height: the block's bottom (one edge below its top face) just above the opening's floor
     want = np.array([receptacle.centre[0], receptacle.centre[1],

@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from novaplan_core.errors import ConfigError
+from novaplan_core.geometry.rotations import wrap_period
 from novaplan_core.sim.imagined_motion import (
     BAR_GRIP,
     HAND_ENTRY_OFFSET_M,
@@ -267,7 +268,7 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
         noise = min(PLACE_NOISE_M, clear / 4)
         # turn onto the container's axes (mod 90 degrees): the placement a tight fit needs
         yt = yaw_of(T_t[:3, :3])
-        yaw = yaw0 + wrap(min((yt + k * np.pi / 2 for k in range(4)), key=lambda a: abs(wrap(a - yaw0))) - yaw0)
+        yaw = yaw0 + wrap_period(yt - yaw0, np.pi / 2)
         yaw += rng.normal(0.0, np.radians(1.0))
     elif kind == "drawer":
         unit = _prop(q, target, DrawerUnit)
@@ -286,7 +287,7 @@ def place_goal(q: SceneQuery, name: str, target: str | None, part: str | None, r
         # across the U's two arms: centred on their tops, the bar's long axis along the U's base
         xy = (T_t[:3, :3] @ np.array([0.0, U_ARMS_Y_M, 0.0]) + T_t[:3, 3])[:2]
         yt = yaw_of(T_t[:3, :3])
-        yaw = yaw0 + wrap(min((yt + k * np.pi for k in range(2)), key=lambda a: abs(wrap(a - yaw0))) - yaw0)
+        yaw = yaw0 + wrap_period(yt - yaw0, np.pi)
         yaw += rng.normal(0.0, np.radians(1.5))
     elif kind in ("block", "u", "bar", "arch", "can", "slot", "fmb_base", "pot"):
         yaw = yaw0 + rng.normal(0.0, np.radians(3.0))

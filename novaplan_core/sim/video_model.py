@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from novaplan_core.errors import ConfigError
+from novaplan_core.geometry.rotations import wrap_period
 from novaplan_core.sim.action_scripts import (
     level_cube,
     place_goal,
@@ -66,9 +67,9 @@ from novaplan_core.sim.imagined_motion import (
     SceneQuery,
     mat_of,
     pose_T,
+    quat_of,
     rot,
     tilt_deg,
-    wrap,
     yaw_of,
 )
 from novaplan_core.sim.props import PROP_COLORS
@@ -137,13 +138,6 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 
 def _interp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     return a + (b - a) * float(_min_jerk(np.array(s)))
-
-
-def _quat_of(R: np.ndarray) -> np.ndarray:
-    """wxyz quaternion of a rotation matrix."""
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
-    return q
 
 
 def _extra_rng(seed: int) -> np.random.Generator:
@@ -444,8 +438,7 @@ class SimVideoModel:
             p_goal = d.qpos[tadr:tadr + 3] + np.array([0.0, 0.0, BLOCK_SIZE])
             # squared on the block below by the smallest turn (a quarter turn maps a cube onto itself)
             yt = yaw_of(level_cube(mat_of(d.qpos[tadr + 3:tadr + 7])))
-            yaw_goal = yaw0 + min((wrap(yt + k * np.pi / 2 - yaw0) for k in range(4)), key=abs) \
-                + rng.normal(0.0, np.radians(3))
+            yaw_goal = yaw0 + wrap_period(yt - yaw0, np.pi / 2) + rng.normal(0.0, np.radians(3))
         else:
             p_goal = p_start + np.array([0.0, 0.0, 0.0])
             yaw_goal = yaw0
@@ -576,7 +569,7 @@ class SimVideoModel:
                 hand_T[k] = self._hand_pose_for(grasp_pts[k], scale, hand_yaw)
         extra = _extra_rng(seed)
         fr = {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release}
-        quats = np.array([_quat_of(rot([0.0, 0.0, 1.0], obj_yaw[k] - yaw0) @ R0) for k in range(T)])
+        quats = np.array([quat_of(rot([0.0, 0.0, 1.0], obj_yaw[k] - yaw0) @ R0) for k in range(T)])
         poses = np.concatenate([obj_pos, quats], axis=1)
         out_frames: list[int] = []
         if label_flaw == "hand_out_of_frame":
