@@ -22,7 +22,7 @@ def flow_image(first_frame: np.ndarray, tracks: Tracks2D, max_tracks: int = 48, 
     img = first_frame.copy()
     T, n, _ = tracks.uv.shape
     rng = np.random.default_rng(seed)
-    pick = rng.choice(n, size=min(n, max_tracks), replace=False) if n else []
+    pick: np.ndarray = rng.choice(n, size=min(n, max_tracks), replace=False) if n else np.zeros(0, dtype=int)
     for i in pick:
         for t in range(1, T):
             if tracks.visible[t, i] and tracks.visible[t - 1, i]:
