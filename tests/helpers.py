@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
+import pytest
 
 from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
@@ -25,6 +29,41 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 """Headless flags under which WebGL works here (software ANGLE) and nothing phones home."""
+
+STAGE_CEILING_S = 1800.0
+"""Ceiling for one pipeline stage an end-to-end test waits on (imagining and scoring a batch,
+grounding, a watched motion), seconds. Not a speed target: the tests wait on events and this
+only stops a hung run; it is generous so that a loaded 2-core machine cannot fail them."""
+UI_CEILING_S = 600.0
+"""Ceiling for a click or a typed value to reach the server, or a page element to change, seconds."""
+UI_CEILING_MS = int(UI_CEILING_S * 1000)
+"""The same ceiling for Playwright's ``timeout=`` arguments, milliseconds."""
+
+T = TypeVar("T")
+
+
+def wait_for(cond: Callable[[], T], what: str, *, ceiling_s: float = STAGE_CEILING_S,
+             alive: Callable[[], bool] | None = None, status: Callable[[], Any] | None = None,
+             poll_s: float = 0.1) -> T:
+    """Poll ``cond`` until it returns a truthy value and return it.
+
+    Fails the test naming ``what`` when ``alive`` reports the run over first, or at
+    ``ceiling_s``; ``status`` (e.g. the console's status line) is quoted in the message.
+    """
+    deadline = time.monotonic() + ceiling_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        said = f"; status: {status()}" if status is not None else ""
+        if alive is not None and not alive():
+            value = cond()
+            if value:
+                return value
+            pytest.fail(f"the run ended while waiting for {what}{said}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"waited {ceiling_s:.0f} s for {what} and it did not happen{said}")
+        time.sleep(poll_s)
 
 
 def stacking_proposal(obj: str = "blue", target: str = "red") -> Proposal:

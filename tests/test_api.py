@@ -17,7 +17,6 @@ import sys
 import threading
 import time
 import types
-from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -46,14 +45,15 @@ from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.supervisor import Decision
 from tests.fakes.console_fake import FakeConsole, PendingDecision, RunsFixture, choose_request, write_runs
+from tests.helpers import STAGE_CEILING_S, UI_CEILING_S
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-WS_RECV_TIMEOUT_S = 5.0
+WS_RECV_TIMEOUT_S = 60.0
 """Longest wait for one event-stream message, seconds."""
-ROUND_TRIP_DECISION_TIMEOUT_S = 300.0
+ROUND_TRIP_DECISION_TIMEOUT_S = STAGE_CEILING_S
 """Real console: imagining and scoring the first candidates on a shared CPU, seconds."""
-LOG_TIMEOUT_S = 30.0
+LOG_TIMEOUT_S = UI_CEILING_S
 """Real console: from the HTTP answer to the decision in events.jsonl, seconds."""
 
 MUTATING: list[tuple[str, dict[str, Any] | None]] = [
@@ -499,7 +499,7 @@ def test_openapi_fuzz_never_errors_and_matches_the_schema(label: str, mode: Gene
                                              path_parameters={"episode_id": runs.succeeded, "path": name})
                        for name in ("step_001/start.png", "events.jsonl", "closed_loop_summary.json")]
 
-    @settings(max_examples=FUZZ_EXAMPLES, deadline=timedelta(seconds=15), suppress_health_check=list(HealthCheck),
+    @settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
               database=None)
     @given(case=st.one_of(strategies))
     def fuzz(case: schemathesis.Case) -> None:
@@ -629,7 +629,7 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
             assert (made[1]["action"], made[1]["rollout_id"], made[1]["note"]) == ("pick", pick, "api: round trip")
 
             assert http.post("/api/estop", headers={"Authorization": f"Bearer {app.api_token}"}).status_code == 200
-            deadline = time.monotonic() + 60.0
+            deadline = time.monotonic() + UI_CEILING_S
             while app.episode_running and time.monotonic() < deadline:
                 time.sleep(0.2)
             assert not app.episode_running

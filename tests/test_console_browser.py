@@ -17,15 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
 
 SCREENSHOT = Path("/tmp/console.png")
-PAGE_LOAD_TIMEOUT_MS = 60_000
-"""The viser client bundle and first websocket sync, milliseconds."""
-DECISION_TIMEOUT_S = 240.0
-"""Imagining and scoring rollouts (incl. regenerations), or grounding and planning, on CPU, seconds."""
-MOTION_TIMEOUT_S = 120.0
-"""From "Execute motion" to a visible arm motion, seconds."""
 MIN_JOINT_CHANGE_RAD = 0.05
 """Largest joint change that counts as "the arm moved", radians."""
 
@@ -48,38 +42,30 @@ def _block_positions(app) -> dict[str, np.ndarray]:
     return {name: app.world.block_pose(name)[0] for name in app.world.scene.info.block_names}
 
 
-def _wait_enabled(button, app, deadline: float) -> None:
-    """Wait until ``button`` is enabled (until ``deadline``, monotonic seconds).
-
-    Fails early, with the console's status line, if the episode ends first.
-    """
-    while time.monotonic() < deadline:
-        if button.is_enabled():
-            return
-        if not app.episode_running:
-            pytest.fail(f"the episode ended before the button was enabled; status: {app.status_text}")
-        time.sleep(0.25)
-    pytest.fail(f"button still disabled at the deadline; status: {app.status_text}")
+def _wait_enabled(button, app, what: str, ceiling_s: float = STAGE_CEILING_S) -> None:
+    """Wait until ``button`` is enabled; fails naming ``what``, early if the episode ends first."""
+    wait_for(button.is_enabled, f"{what} to be enabled", ceiling_s=ceiling_s,
+             alive=lambda: app.episode_running, status=lambda: app.status_text, poll_s=0.25)
 
 
-def _approve_until(page, app, kind: str, deadline: float) -> None:
+def _approve_until(page, app, kind: str) -> None:
     """Approve every pending request (proposal, flow, grasp) up to one of ``kind``."""
     approvals = {"review_proposal": "Approve proposal", "choose_flow": "Keep flow", "choose_grasp": "Keep grasp"}
-    while time.monotonic() < deadline:
+
+    def step() -> bool:
         pending = app.session.pending
         if pending is not None and pending.kind == kind:
-            return
+            return True
         if pending is not None and pending.kind in approvals:
             button = page.get_by_role("button", name=approvals[pending.kind], exact=True)
-            _wait_enabled(button, app, deadline)
+            _wait_enabled(button, app, f"'{approvals[pending.kind]}'", ceiling_s=UI_CEILING_S)
             button.click()
-            while app.session.pending is pending and time.monotonic() < deadline:
-                time.sleep(0.1)
-            continue
-        if not app.episode_running:
-            pytest.fail(f"the episode ended before {kind} was asked; status: {app.status_text}")
-        time.sleep(0.25)
-    pytest.fail(f"no {kind} request before the deadline; status: {app.status_text}")
+            wait_for(lambda: app.session.pending is not pending, f"the {pending.kind} approval to be taken",
+                     ceiling_s=UI_CEILING_S, status=lambda: app.status_text)
+        return False
+
+    wait_for(step, f"a {kind} request", ceiling_s=STAGE_CEILING_S, alive=lambda: app.episode_running,
+             status=lambda: app.status_text, poll_s=0.25)
 
 
 def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
@@ -105,22 +91,22 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
             app.start()
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.goto(app.url, timeout=PAGE_LOAD_TIMEOUT_MS)
+            page.set_default_timeout(UI_CEILING_MS)
+            page.goto(app.url, timeout=UI_CEILING_MS)
 
             estop = page.get_by_role("button", name="E-STOP")
-            expect(estop).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
+            expect(estop).to_be_visible(timeout=UI_CEILING_MS)
             expect(estop).to_be_enabled()
             page.get_by_text("Control token", exact=True).first.locator("xpath=ancestor::div[2]").locator(
                 "input").first.fill(app.api_token)
             page.get_by_role("button", name="Take control").click()
-            expect(page.get_by_text("You control this console.")).to_be_visible(timeout=30_000)
+            expect(page.get_by_text("You control this console.")).to_be_visible(timeout=UI_CEILING_MS)
 
             approve = page.get_by_role("button", name="Approve top rollout")
             regenerate = page.get_by_role("button", name="Regenerate")
-            choose_deadline = time.monotonic() + DECISION_TIMEOUT_S
             while True:
-                _approve_until(page, app, "choose_rollout", choose_deadline)
-                _wait_enabled(approve, app, choose_deadline)
+                _approve_until(page, app, "choose_rollout")
+                _wait_enabled(approve, app, "'Approve top rollout'")
                 pending = app.session.pending
                 if pending is None or pending.kind != "choose_rollout":
                     pytest.fail(f"'Approve top rollout' enabled but the session waits for {pending!r}")
@@ -128,55 +114,51 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
                     break
                 # No candidate passed the rubric: do what an operator (and the auto supervisor) does.
                 regenerate.click()
-                expect(approve).to_be_disabled(timeout=10_000)
+                expect(approve).to_be_disabled(timeout=UI_CEILING_MS)
             q_before = _arm_q(app)
             blocks_before = _block_positions(app)
 
             # The grid of rollouts is on the page as a decoded image, not a placeholder.
             grid = page.locator("img[src^='blob:']").first
-            expect(grid).to_be_visible(timeout=30_000)
+            expect(grid).to_be_visible(timeout=UI_CEILING_MS)
             grid_width = grid.evaluate("img => img.naturalWidth")
             if grid_width < 64:
                 pytest.fail(f"the rollout grid image is only {grid_width} px wide")
             approve.click()
 
             execute = page.get_by_role("button", name="Execute motion")
-            _approve_until(page, app, "approve_motion", time.monotonic() + DECISION_TIMEOUT_S)
-            _wait_enabled(execute, app, time.monotonic() + DECISION_TIMEOUT_S)
+            _approve_until(page, app, "approve_motion")
+            _wait_enabled(execute, app, "'Execute motion'")
             if app.session.pending is None or app.session.pending.kind != "approve_motion":
                 pytest.fail(f"'Execute motion' enabled but the session waits for {app.session.pending!r}")
             expect(approve).to_be_disabled()
             execute.click()
 
-            deadline = time.monotonic() + MOTION_TIMEOUT_S
-            moved = 0.0
-            while time.monotonic() < deadline:
-                moved = float(np.max(np.abs(_arm_q(app) - q_before)))
-                if moved > MIN_JOINT_CHANGE_RAD:
-                    break
-                time.sleep(0.2)
+            wait_for(lambda: float(np.max(np.abs(_arm_q(app) - q_before))) > MIN_JOINT_CHANGE_RAD,
+                     "the arm to move after 'Execute motion'", ceiling_s=STAGE_CEILING_S,
+                     status=lambda: app.status_text, poll_s=0.2)
+            moved = float(np.max(np.abs(_arm_q(app) - q_before)))
             blocks_after = _block_positions(app)
             shift = max(float(np.linalg.norm(blocks_after[n] - blocks_before[n])) for n in blocks_before)
             print(
                 f"\nconsole e2e: arm moved {moved:.3f} rad, largest block shift {shift * 1000:.1f} mm, "
                 f"{time.monotonic() - t0:.1f} s; status: {app.status_text!r}"
             )
-            assert moved > MIN_JOINT_CHANGE_RAD, (
-                f"arm joints changed by at most {moved:.4f} rad within {MOTION_TIMEOUT_S} s; status: {app.status_text}"
-            )
+            assert moved > MIN_JOINT_CHANGE_RAD, f"arm joints changed by at most {moved:.4f} rad"
             assert page.locator("img").count() > 0
 
             confirm = page.get_by_role("button", name="Confirm verdict")
-            _wait_enabled(confirm, app, time.monotonic() + MOTION_TIMEOUT_S)
+            _wait_enabled(confirm, app, "'Confirm verdict'")
             confirm.click()
             assert app.runner is not None
             events_path = Path(app.runner.log.dir) / "events.jsonl"
-            deadline = time.monotonic() + 30.0
-            confirmed: list[dict] = []
-            while not confirmed and time.monotonic() < deadline:
-                confirmed = [e for e in map(json.loads, events_path.read_text().splitlines())
-                             if e["kind"] == "decision_made" and e.get("kind_") == "confirm_verification"]
-                time.sleep(0.2)
+
+            def confirmations() -> list[dict]:
+                return [e for e in map(json.loads, events_path.read_text().splitlines())
+                        if e["kind"] == "decision_made" and e.get("kind_") == "confirm_verification"]
+
+            confirmed = wait_for(confirmations, "the verdict confirmation in events.jsonl", ceiling_s=UI_CEILING_S,
+                                 poll_s=0.2)
             assert confirmed and confirmed[0]["action"] == "confirm", "the verdict confirmation was not logged"
         finally:
             if page is not None:

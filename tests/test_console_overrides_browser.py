@@ -17,16 +17,8 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
 
-PAGE_LOAD_TIMEOUT_MS = 60_000
-"""The viser client bundle and first websocket sync, milliseconds."""
-STEP_TIMEOUT_S = 300.0
-"""One supervised step on CPU: imagining and scoring rollouts, grounding, planning, executing, seconds."""
-UI_TIMEOUT_S = 15.0
-"""A click or a typed value reaching the server, or a button being enabled after a request, seconds."""
-ACTION_TIMEOUT_MS = 90_000
-"""One Playwright click or fill: the page shares two CPU cores with the episode and software WebGL, ms."""
 VIEWER_WAIT_S = 3.0
 """How long a viewer's click is given to (wrongly) be submitted, seconds."""
 VIEWPORT = {"width": 1100, "height": 760}
@@ -55,19 +47,13 @@ def _console(tmp_path: Path):
 def _fill(page, label: str, text: str) -> None:
     """Type ``text`` into the viser GUI field labelled ``label`` (an input or a text area)."""
     row = page.get_by_text(label, exact=True).first.locator("xpath=ancestor::div[2]")
-    row.locator("input, textarea").first.fill(text, timeout=ACTION_TIMEOUT_MS)
+    row.locator("input, textarea").first.fill(text, timeout=UI_CEILING_MS)
 
 
-def _wait(cond, what: str, app, timeout_s: float = UI_TIMEOUT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        if not app.episode_running:
-            pytest.fail(f"the episode ended while waiting for {what}; status: {app.status_text}")
-        time.sleep(0.1)
-    pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}; status: {app.status_text}")
+def _wait(cond, what: str, app, ceiling_s: float = UI_CEILING_S) -> Any:
+    """Wait on an event of the episode or the page (see ``tests.helpers.wait_for``)."""
+    return wait_for(cond, what, ceiling_s=ceiling_s, alive=lambda: app.episode_running,
+                    status=lambda: app.status_text)
 
 
 def _pending(app, kinds: set[str]):
@@ -92,22 +78,23 @@ def _open(pw, app, browsers: list):
     browsers.append(browser)
     # A small viewport: software WebGL renders every frame on the CPU the episode also needs.
     page = browser.new_page(viewport=VIEWPORT)
-    page.goto(app.url, timeout=PAGE_LOAD_TIMEOUT_MS)
-    expect(page.get_by_role("button", name="E-STOP")).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
+    page.set_default_timeout(UI_CEILING_MS)
+    page.goto(app.url, timeout=UI_CEILING_MS)
+    expect(page.get_by_role("button", name="E-STOP")).to_be_visible(timeout=UI_CEILING_MS)
     return page
 
 
 def _take_control(page, app) -> None:
     _fill(page, "Control token", app.api_token)
-    page.get_by_role("button", name="Take control").click(timeout=ACTION_TIMEOUT_MS)
+    page.get_by_role("button", name="Take control").click(timeout=UI_CEILING_MS)
     _wait(lambda: app.control.controller_id is not None, "the page to become the controller", app)
-    page.get_by_text("You control this console.").wait_for(timeout=UI_TIMEOUT_S * 1e3)
+    page.get_by_text("You control this console.").wait_for(timeout=UI_CEILING_MS)
 
 
 def _click(page, app, name: str) -> None:
     button = page.get_by_role("button", name=name, exact=True)
     _wait(button.is_enabled, f"'{name}' to be enabled", app)
-    button.click(timeout=ACTION_TIMEOUT_MS)
+    button.click(timeout=UI_CEILING_MS)
 
 
 def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
@@ -126,12 +113,9 @@ def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
             app.start()
             page = _open(pw, app, browsers)
             _take_control(page, app)
-            deadline = time.monotonic() + STEP_TIMEOUT_S
             while "confirm_verification" not in done:
-                if time.monotonic() > deadline:
-                    pytest.fail(f"the step was not through within {STEP_TIMEOUT_S} s; done: {done}")
                 request = _wait(lambda: _pending(app, STEP_KINDS), f"the next decision after {done}", app,
-                                timeout_s=max(1.0, deadline - time.monotonic()))
+                                ceiling_s=STAGE_CEILING_S)
                 kind = request.kind
                 if kind == "review_proposal":
                     edited_action = request.payload["proposals"][0]["action"] + EDIT_SUFFIX
@@ -205,16 +189,17 @@ def test_viewer_without_the_token_cannot_decide(tmp_path: Path) -> None:
             _take_control(controller, app)
             controller_id = app.control.controller_id
             viewer = _open(pw, app, browsers)
-            request = _wait(lambda: _pending(app, {"review_proposal"}), "the proposal review", app, timeout_s=60.0)
-            viewer.get_by_text("Viewer — read only.", exact=False).first.wait_for(timeout=UI_TIMEOUT_S * 1e3)
+            request = _wait(lambda: _pending(app, {"review_proposal"}), "the proposal review", app,
+                            ceiling_s=STAGE_CEILING_S)
+            viewer.get_by_text("Viewer — read only.", exact=False).first.wait_for(timeout=UI_CEILING_MS)
             # A viewer types a different action, then approves: neither may reach the session.
             panel = app.panels["review_proposal"]
             before = panel.action.value
             approve = viewer.get_by_role("button", name="Approve proposal")
             _wait(approve.is_enabled, "'Approve proposal' on the viewer's page", app)
             _fill(viewer, "Proposal action", "Knock the tower over.")
-            approve.click(timeout=ACTION_TIMEOUT_MS)
-            viewer.get_by_role("button", name="Abort", exact=True).click(timeout=ACTION_TIMEOUT_MS)
+            approve.click(timeout=UI_CEILING_MS)
+            viewer.get_by_role("button", name="Abort", exact=True).click(timeout=UI_CEILING_MS)
             time.sleep(VIEWER_WAIT_S)
             assert app.session.pending is request, "a viewer's click answered the pending request"
             assert app.control.controller_id == controller_id
@@ -269,7 +254,7 @@ def test_moving_the_star_in_the_browser_moves_the_imagined_push(tmp_path: Path) 
             _take_control(page, app)
             app.start_episode()
             request = _wait(lambda: _pending(app, {"review_recovery"}), "the push recovery", app,
-                            timeout_s=2 * STEP_TIMEOUT_S)
+                            ceiling_s=2 * STAGE_CEILING_S)
             u, v = request.payload["contact_px"]
             moved = (float(round(u)), float(round(v)) + 6.0)
             _wait(page.get_by_role("button", name="Submit recovery edit").is_enabled, "the edit button", app)
@@ -280,7 +265,7 @@ def test_moving_the_star_in_the_browser_moves_the_imagined_push(tmp_path: Path) 
             _click(page, app, "Submit recovery edit")
             _wait(lambda: app.session.pending is not request, "the recovery edit to be taken", app)
             app.session.set_auto_approve(True)
-            _wait(lambda: imagined, "the recovery's rollouts", app, timeout_s=STEP_TIMEOUT_S)
+            _wait(lambda: imagined, "the recovery's rollouts", app, ceiling_s=STAGE_CEILING_S)
             app.estop()
             events = _events(app)
         finally:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -16,9 +15,9 @@ from novaplan_core.planning.loop import EpisodeRunner
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
 from novaplan_core.tasks import make_task
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, UI_CEILING_MS, UI_CEILING_S, wait_for
 
-PAGE_LOAD_TIMEOUT_MS = 60_000
+PAGE_LOAD_TIMEOUT_MS = UI_CEILING_MS
 
 
 @pytest.fixture(scope="module")
@@ -100,12 +99,11 @@ def test_replay_shows_the_runs_steps_in_the_browser(recorded):
             page.goto(f"http://127.0.0.1:{port}", timeout=PAGE_LOAD_TIMEOUT_MS)
             page.get_by_text("Replay").first.click()  # the folder starts collapsed
             page.get_by_role("button", name="Open run").click(timeout=PAGE_LOAD_TIMEOUT_MS)
-            deadline = time.monotonic() + 60
-            while panel.replay is None and time.monotonic() < deadline:
-                time.sleep(0.2)
+            wait_for(lambda: panel.replay is not None, "the replay panel to open the run", ceiling_s=UI_CEILING_S,
+                     poll_s=0.2)
             assert panel.replay is not None and panel.replay.dir == run
-            page.get_by_text("block_stacking").first.wait_for(timeout=30_000)  # the run's summary
-            page.get_by_text("choose_rollout: approve").first.wait_for(timeout=30_000)  # step 1's decisions
+            page.get_by_text("block_stacking").first.wait_for(timeout=UI_CEILING_MS)  # the run's summary
+            page.get_by_text("choose_rollout: approve").first.wait_for(timeout=UI_CEILING_MS)  # step 1's decisions
             browser.close()
     finally:
         server.stop()

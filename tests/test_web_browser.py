@@ -14,12 +14,12 @@ import pytest
 
 from app.api import ApiServer, create_api
 from tests.fakes.console_fake import FakeConsole, RunsFixture, write_runs
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, UI_CEILING_MS
 
 TOKEN = "browser-test-token-0123456789"
 CONSOLE_URL = "http://127.0.0.1:18080"
-PAGE_TIMEOUT_MS = 20_000
-"""Loading the page, listing the episodes and decoding the thumbnails, milliseconds."""
+PAGE_TIMEOUT_MS = UI_CEILING_MS
+"""Ceiling for loading the page, listing the episodes and decoding the thumbnails (an event wait), ms."""
 SCREENSHOT = Path("/tmp/episode_browser.png")
 
 pytestmark = [pytest.mark.browser]
