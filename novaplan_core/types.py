@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from novaplan_core.sim.scene import CameraIntrinsics
+from novaplan_core.camera import CameraIntrinsics
 
 
 @dataclass(frozen=True)
@@ -30,8 +30,6 @@ class Observation:
     def resized(self, width: int, height: int) -> Observation:
         """The same observation at another resolution (area-averaged RGB, nearest depth, scaled intrinsics)."""
         import cv2
-
-        from novaplan_core.sim.scene import CameraIntrinsics
 
         K = self.intrinsics
         sx, sy = width / K.width, height / K.height

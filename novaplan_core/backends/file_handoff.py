@@ -44,8 +44,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import BackendPayloadError, BackendTimeout, ConfigError
-from novaplan_core.sim.scene import CameraIntrinsics
 from novaplan_core.types import Observation
 
 STATUS_AWAITING = "awaiting_external_execution"

@@ -34,8 +34,8 @@ from novaplan_core.backends._http import (
     server_detail,
 )
 from novaplan_core.backends.protocols import ProgressCallback
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import BackendError, BackendJobNotFound, BackendPayloadError, ConfigError
-from novaplan_core.sim.scene import CameraIntrinsics
 
 ENV_URL = "NOVAPLAN_OBJECT_FLOW_SERVER_URL"
 DEFAULT_URL = "http://127.0.0.1:7001"

@@ -28,8 +28,8 @@ import numpy as np
 from novaplan_core.backends import media
 from novaplan_core.backends._http import RetryPolicy, check_timeout, json_object, request, server_detail
 from novaplan_core.backends.protocols import HandFrame
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import BackendContractError, BackendError, BackendPayloadError, ConfigError
-from novaplan_core.sim.scene import CameraIntrinsics
 
 ENV_URL = "NOVAPLAN_HAND_FLOW_SERVER_URL"
 DEFAULT_URL = "http://127.0.0.1:8080/predict"

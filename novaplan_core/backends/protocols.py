@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from novaplan_core.sim.scene import CameraIntrinsics
+from novaplan_core.camera import CameraIntrinsics
 
 ProgressCallback = Callable[[str, float], None]
 """progress(stage, fraction in [0, 1]) for long-running backend calls."""

@@ -45,7 +45,7 @@ import numpy as np
 from novaplan_core.errors import CalibrationError
 
 if TYPE_CHECKING:
-    from novaplan_core.sim.scene import CameraIntrinsics
+    from novaplan_core.camera import CameraIntrinsics
 
 PALM_JOINT_IDS: tuple[int, ...] = (0, 5, 9, 13, 17)
 """Wrist and the four finger MCP joints: the points the palm plane is fitted to."""

@@ -23,8 +23,17 @@ from typing import Any
 
 import numpy as np
 
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.config import HandCalibrationConfig
 from novaplan_core.errors import CalibrationError
+from novaplan_core.geometry.hand_model import (
+    BONES,
+    FINGERS,
+    FINGERTIP_IDS,
+    capsule_mesh,
+    hand_joints_local,
+    palm_capsules,
+)
 from novaplan_core.geometry.palm_frame import (
     MIN_Z_M,
     hand_mask,
@@ -33,8 +42,6 @@ from novaplan_core.geometry.palm_frame import (
     poses_from_rotations,
 )
 from novaplan_core.perception.pointcloud import project, unproject
-from novaplan_core.sim.hand import BONES, FINGERS, FINGERTIP_IDS, capsule_mesh, hand_joints_local, palm_capsules
-from novaplan_core.sim.scene import CameraIntrinsics
 
 MODES: tuple[str, ...] = ("grasp", "non_prehensile")
 LAYERS: dict[str, str] = {"raw": "raw", "red": "raw", "scaled": "scaled", "green": "scaled",

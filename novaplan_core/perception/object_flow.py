@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.config import ObjectFlowConfig
 from novaplan_core.geometry.kabsch import ransac_kabsch, rotation_angle_deg
 from novaplan_core.perception.pointcloud import project, sample_depth_median, unproject
 from novaplan_core.perception.tracking import Tracks2D, lk_step, on_mask, sample_keypoints
-from novaplan_core.sim.scene import CameraIntrinsics
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from novaplan_core.sim.scene import CameraIntrinsics
+from novaplan_core.camera import CameraIntrinsics
 
 
 def unproject(uv: np.ndarray, z: np.ndarray, K: CameraIntrinsics) -> np.ndarray:

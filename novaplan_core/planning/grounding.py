@@ -23,7 +23,7 @@ from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.planning.part_seating import PartPlace, seat_part
 from novaplan_core.planning.seating import release_opening, seat_in_receptacle, seats, with_block_bottom
 from novaplan_core.planning.switching import flow_switch_record
-from novaplan_core.sim.scene import GRIPPER_STROKE
+from novaplan_core.robot_model.gripper import GRIPPER_STROKE
 from novaplan_core.types import Observation
 
 GRIPPER_OPEN = GRIPPER_STROKE / 2.0

@@ -38,7 +38,7 @@ from novaplan_core.planning.switching import flow_switch_record, object_flow_eva
 from novaplan_core.recording_artifacts import write_grounding
 from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
 from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
-from novaplan_core.sim.fr3 import HOME_QPOS
+from novaplan_core.robot_model.fr3 import HOME_QPOS
 from novaplan_core.supervisor import Decision
 from novaplan_core.types import Observation, Proposal, Rollout
 

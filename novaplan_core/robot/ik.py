@@ -20,7 +20,7 @@ import pinocchio as pin
 from novaplan_core.config import MotionConfig
 from novaplan_core.errors import ConfigError, IKError
 from novaplan_core.robot.kinematics import Fr3Kinematics
-from novaplan_core.sim.fr3 import HOME_QPOS
+from novaplan_core.robot_model.fr3 import HOME_QPOS
 
 NULLSPACE_GAIN = 0.05
 """Fraction of (HOME_QPOS - q) pulled per iteration inside the task null space."""

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from novaplan_core.errors import ConfigError, ModelLoadError
-from novaplan_core.sim.fr3 import (
+from novaplan_core.robot_model.fr3 import (
     ARM_JOINTS,
     JOINT_LOWER,
     JOINT_TORQUE_LIMITS,

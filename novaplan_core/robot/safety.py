@@ -22,7 +22,7 @@ from novaplan_core.config import MotionConfig
 from novaplan_core.errors import ConfigError, UnsafeTrajectory
 from novaplan_core.robot.kinematics import LINK_NAMES, Fr3Kinematics
 from novaplan_core.robot.trajectory import JointTrajectory
-from novaplan_core.sim.fr3 import ARM_JOINTS
+from novaplan_core.robot_model.fr3 import ARM_JOINTS
 from novaplan_core.sim.scene import SceneModel
 
 LIMIT_SLACK_RAD = 1e-6

@@ -36,7 +36,7 @@ from novaplan_core.config import MotionConfig
 from novaplan_core.errors import ConfigError, IKError
 from novaplan_core.robot.ik import solve_ik
 from novaplan_core.robot.kinematics import Fr3Kinematics
-from novaplan_core.sim.scene import GRIPPER_STROKE
+from novaplan_core.robot_model.gripper import GRIPPER_STROKE
 
 GRIPPER_MAX = GRIPPER_STROKE / 2.0
 """Largest gripper command (fully open half-opening per finger), metres."""

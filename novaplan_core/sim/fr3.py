@@ -11,23 +11,17 @@ from __future__ import annotations
 import logging
 
 import mujoco
-import numpy as np
+
+from novaplan_core.robot_model.fr3 import (
+    ARM_JOINTS,
+    HOME_QPOS,
+    JOINT_LOWER,
+    JOINT_TORQUE_LIMITS,
+    JOINT_UPPER,
+    JOINT_VEL_LIMITS,
+)
 
 log = logging.getLogger(__name__)
-
-ARM_JOINTS: tuple[str, ...] = tuple(f"fr3_joint{i}" for i in range(1, 8))
-"""Joint names, base to flange, as in menagerie's fr3.xml."""
-
-JOINT_LOWER = np.array([-2.9007, -1.8361, -2.9007, -3.0770, -2.8763, 0.4398, -3.0508])
-"""FR3 joint position lower limits, radians."""
-JOINT_UPPER = np.array([2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508])
-"""FR3 joint position upper limits, radians."""
-JOINT_VEL_LIMITS = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
-"""FR3 joint velocity limits (Franka datasheet), radians per second."""
-JOINT_TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
-"""FR3 joint torque limits, newton-metres."""
-HOME_QPOS = np.array([0.0, -0.7739, 0.0, -2.2450, 0.0, 1.4711, 0.785398])
-"""Parked pose, TCP at (0.30, 0, 0.50) m pointing down: high and back, clear of the camera's view of the table."""
 
 # Body frames of the FR3 (pos, quat wxyz) relative to the parent body: the
 # published kinematics, identical to menagerie's fr3.xml.
@@ -101,3 +95,14 @@ def load_fr3_spec() -> tuple[mujoco.MjSpec, str]:
             "(published kinematics, primitive geometry)", str(exc).splitlines()[0][:160],
         )
         return _builtin_spec(), "builtin"
+
+
+__all__ = [
+    "ARM_JOINTS",
+    "HOME_QPOS",
+    "JOINT_LOWER",
+    "JOINT_TORQUE_LIMITS",
+    "JOINT_UPPER",
+    "JOINT_VEL_LIMITS",
+    "load_fr3_spec",
+]

@@ -17,7 +17,9 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import ConfigError
+from novaplan_core.robot_model.gripper import GRIPPER_STROKE, GRIPPER_TCP_OFFSET
 from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS, JOINT_TORQUE_LIMITS, load_fr3_spec
 
 if TYPE_CHECKING:
@@ -46,36 +48,10 @@ BLOCK_COLORS: dict[str, tuple[float, float, float]] = {
 }
 """Block colours (linear RGB in [0, 1]), chosen far apart in hue and away from skin."""
 
-GRIPPER_STROKE = 0.085
-"""Robotiq 2F-85 stroke: distance between the pads when fully open, metres."""
-GRIPPER_TCP_OFFSET = 0.13
-"""Flange (attachment_site) to TCP (midpoint between the pad centres) along +Z, metres."""
-
 CONTACT_SOLREF = (0.004, 1.0)
 """solref (time constant s, damping ratio) on pads and objects: stiff enough to hold a block."""
 TIMESTEP = 0.002
 """Physics timestep, seconds."""
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics; u = fx X/Z + cx, v = fy Y/Z + cy (OpenCV, pixel centres at integers)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) float64 camera matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def as_list(self) -> list[float]:
-        """[fx, fy, cx, cy], the reference services' order."""
-        return [self.fx, self.fy, self.cx, self.cy]
 
 
 def default_intrinsics() -> CameraIntrinsics:
