@@ -3,7 +3,7 @@
 An antipodal sampler reads a part's cloud as one blob: the U's two arms and the dark gap
 between them merge into one colour region, so a "face" sampled at the edge of what the camera
 saw may be the inside of an arm, and a grasp across one arm puts the other pad on the second
-arm. The kit's parts are known CAD (``sim.props.PART_BOXES``, the model of the kit, not its
+arm. The kit's parts are known CAD (``priors.fmb_kit.PART_BOXES``, the model of the kit, not its
 state) and the camera gives each part's top outline (``perception.fmb.perceive_part``: centre,
 turn, top height). The grasps are built where a hand wraps the part (``PART_GRASP_FACE``: the U's
 base, the bar's middle, the arch's beam): top-down, closing across the part's thin side, the
@@ -27,7 +27,7 @@ from novaplan_core.geometry.rotations import rot_z
 from novaplan_core.grasping.grasp_set import GraspSet, frames_from_axes
 from novaplan_core.grasping.gripper_model import collision_free
 from novaplan_core.perception.fmb import PART_SHAPE_WORDS, PerceivedPart
-from novaplan_core.sim.props import PART_BOXES, PART_GRASP_FACE
+from novaplan_core.priors.fmb_kit import PART_BOXES, PART_GRASP_FACE
 
 OFFSETS_M = (0.0, -0.01, 0.01, -0.02, 0.02)
 """Grasp positions along the part's long side (its x) from the face point, metres; ranked in this

@@ -5,7 +5,7 @@ as the highest band of the board mask's 3D points; the board outline is that ban
 ``cv2.minAreaRect`` (long side = board x). Sockets are the holes in the top band: a
 2 mm occupancy grid of the top points in the board frame, whose empty connected
 regions (away from the board edge) are matched to the part footprints of the kit (the
-parts' CAD boxes, ``sim.props.PART_BOXES``: the model of the kit, not its state). The
+parts' CAD boxes, ``priors.fmb_kit.PART_BOXES``: the model of the kit, not its state). The
 arch socket is the pair of leg holes; the U socket's turn (the U has no symmetry) is
 read from where the hole is closed across its middle (the U's base).
 
@@ -24,7 +24,7 @@ import numpy as np
 from novaplan_core.errors import PerceptionError
 from novaplan_core.perception.scene_state import mask_points_world
 from novaplan_core.perception.segmentation import colour_mask
-from novaplan_core.sim.props import PART_BOXES, part_footprint
+from novaplan_core.priors.fmb_kit import PART_BOXES, part_footprint
 from novaplan_core.types import Observation
 
 GRID_M = 0.002

@@ -26,7 +26,7 @@ import pinocchio as pin
 
 from novaplan_core.geometry.rotations import rot_z, wrap_period
 from novaplan_core.perception.fmb import PerceivedPart
-from novaplan_core.sim.props import PART_BOXES, part_bottom
+from novaplan_core.priors.fmb_kit import PART_BOXES, part_bottom
 
 SNAP_MAX_M = 0.03
 """The flow's end is seated only when the part's origin ends this close (xy) to its place, metres

@@ -18,7 +18,7 @@ import numpy as np
 from novaplan_core.perception.props import KINDS, PerceivedReceptacle
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import HSV_RANGES
-from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.priors.blocks import BLOCK_SIZE
 
 INSIDE_MARGIN_M = 0.004
 """A block counts as inside when its centre is this far within the rim's outline, metres."""

@@ -22,6 +22,7 @@ from novaplan_core.backends.protocols import VLM
 from novaplan_core.backends.schemas import FINISH_ACTION, schema_for
 from novaplan_core.config import PlannerConfig
 from novaplan_core.errors import BackendPayloadError, ConfigError, PerceptionError
+from novaplan_core.language import asks_alignment
 from novaplan_core.perception.pointcloud import project
 from novaplan_core.perception.props import receptacle_kind
 from novaplan_core.perception.receptacle_map import ReceptacleMap
@@ -70,7 +71,6 @@ from novaplan_core.planning.prompts import (
 from novaplan_core.planning.rule_planner import RulePlanner, action_text, stack_height
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.planning.verification import VERIFY_TOP_TOLERANCE_M, Verdict, verify_step
-from novaplan_core.sim.video_model import asks_alignment
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 PROPOSAL_RETRIES = 1

@@ -14,7 +14,7 @@ import numpy as np
 from novaplan_core.errors import PerceptionError
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
 from novaplan_core.perception.segmentation import HSV_RANGES
-from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.priors.blocks import BLOCK_SIZE
 from novaplan_core.types import Observation, Proposal
 
 FINISH = "FINISH: Hold position"

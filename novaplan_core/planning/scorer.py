@@ -22,6 +22,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from novaplan_core.language import asks_alignment, requested_turn_deg
 from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.receptacle_map import ReceptacleMap
 from novaplan_core.perception.rollout_analysis import RolloutAnalysis
@@ -38,8 +39,7 @@ from novaplan_core.perception.rollout_checks import (
 )
 from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_mask, colour_of
-from novaplan_core.sim.scene import BLOCK_SIZE
-from novaplan_core.sim.video_model import asks_alignment, requested_turn_deg
+from novaplan_core.priors.blocks import BLOCK_SIZE
 from novaplan_core.types import Observation, Proposal, Rollout, Score
 
 MIN_OBJECT_MOTION_M = 0.02

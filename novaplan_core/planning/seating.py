@@ -33,7 +33,7 @@ import numpy as np
 from novaplan_core.geometry.rotations import rot_z, wrap_period
 from novaplan_core.grasping.top_grasp import Grasp
 from novaplan_core.perception.props import PerceivedReceptacle, receptacle_kind
-from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.priors.blocks import BLOCK_SIZE
 
 SEAT_CLEARANCE_M = 0.002
 """The seated block's bottom is let go this far above the opening's floor, metres (as

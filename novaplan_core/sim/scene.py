@@ -19,6 +19,7 @@ import numpy as np
 
 from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import ConfigError
+from novaplan_core.priors.blocks import BLOCK_SIZE
 from novaplan_core.robot_model.gripper import GRIPPER_STROKE, GRIPPER_TCP_OFFSET
 from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS, JOINT_TORQUE_LIMITS, load_fr3_spec
 
@@ -36,8 +37,6 @@ CAMERA_POS = np.array([1.05, 0.0, 0.55])
 CAMERA_LOOKAT = np.array([0.42, 0.0, 0.0])
 """Point the front camera looks at, world frame, metres."""
 
-BLOCK_SIZE = 0.0508
-"""Edge of a 2-inch block, metres."""
 BLOCK_MASS = 0.06
 """Mass of one block, kilograms."""
 BLOCK_COLORS: dict[str, tuple[float, float, float]] = {

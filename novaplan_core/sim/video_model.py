@@ -32,6 +32,7 @@ import numpy as np
 
 from novaplan_core.errors import ConfigError
 from novaplan_core.geometry.rotations import wrap_period
+from novaplan_core.language import asks_alignment, requested_turn_deg
 from novaplan_core.sim.action_scripts import (
     level_cube,
     place_goal,
@@ -81,10 +82,6 @@ from novaplan_core.types import Proposal, Rollout
 
 _COLOR_RE = re.compile(r"\b(" + "|".join(BLOCK_COLORS) + r")\b", re.IGNORECASE)
 
-
-_TURN_RE = re.compile(r"\b(half|quarter)?[ -]?turn|\brotat(e|ing)\b|\btwist", re.IGNORECASE)
-_ALIGN_RE = re.compile(r"\b(square|align(?:ed)?|line (?:it )?up)\b(?:\s+it)?\s+(?:to|with)\b", re.IGNORECASE)
-
 NEW_OBJECT_COLORS: dict[str, tuple[float, float, float]] = {
     "magenta": (0.85, 0.10, 0.60),
     "orange": (0.95, 0.45, 0.05),
@@ -102,23 +99,6 @@ HAND_SCALE_RANGE = (0.82, 0.92)
 pick-and-place, which draws it inline)."""
 OBJECT_RADIUS_M = 0.05
 """Lever arm that turns a rotation difference into metres when ranking changed objects."""
-
-
-def asks_alignment(action: str) -> bool:
-    """Whether the action turns the object only to line it up with something ("turn it square to the slot",
-    "align it with the socket"): a turn of whatever size the alignment needs, not a set angle."""
-    return _ALIGN_RE.search(action) is not None
-
-
-def requested_turn_deg(action: str) -> float:
-    """Yaw the action asks for: a half turn is 180 degrees, any other turn or rotation 90; an alignment
-    (``asks_alignment``) asks for no set angle, 0."""
-    if asks_alignment(action):
-        return 0.0
-    m = _TURN_RE.search(action)
-    if m is None:
-        return 0.0
-    return 180.0 if (m.group(1) or "").lower() == "half" else 90.0
 
 
 def parse_pick_place(action: str, track_object: str) -> tuple[str, str | None]:
