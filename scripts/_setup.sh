@@ -5,6 +5,11 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
+PY="${PYTHON:-python3}"
+# Every package comes from the lock (requirements/<set>.txt, compiled by pip-tools with hashes);
+# a lock older than pyproject.toml stops here with the command that regenerates it.
+"$PY" scripts/lock.py check
+LOCK="$("$PY" scripts/lock.py file "${NOVAPLAN_EXTRAS:-dev}")"
 
 need_pkgs=()
 have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
@@ -28,15 +33,22 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
   fi
 fi
 
-PY="${PYTHON:-python3}"
+PIP_VERSION=26.3.1
 if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating .venv with $($PY --version)" >&2
   "$PY" -m venv .venv
 fi
 # shellcheck disable=SC1091
 . .venv/bin/activate
-python -m pip install -q --upgrade pip >&2
-python -m pip install -q -e ".[${NOVAPLAN_EXTRAS:-dev}]" >&2
+# This machine's pip configuration lists local package folders; pip warns about each folder that
+# lacks a package. Those lines say nothing about the install, so they are dropped here.
+quiet_pip() { python -m pip "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2); }
+quiet_pip install -q "pip==$PIP_VERSION" >&2
+echo "[setup] installing $LOCK" >&2
+quiet_pip install -q --require-hashes --no-deps -r "$LOCK" >&2
+# The package itself, editable, built by the locked hatchling (no build isolation: nothing unlocked).
+quiet_pip install -q --no-deps --no-build-isolation -e . >&2
+quiet_pip check >&2
 
 # Offline machines of this project keep a FR3 model next to the checkout; use it when present.
 if [ -z "${MENAGERIE_ROOT:-}" ] && [ -d "$ROOT/../shared/menagerie/franka_fr3" ]; then

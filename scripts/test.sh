@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Install everything (Chromium included) and run the whole suite: lint, types, pytest.
-# Extra arguments go to pytest (e.g. -m "not slow").
+# Install everything from the lock (Chromium included; the dev and models extras, so the learned-model
+# tests run too) and run the whole suite: lint, types, pytest. Extra arguments go to pytest
+# (e.g. -m "not slow").
 set -euo pipefail
-NOVAPLAN_WITH_BROWSER=1 NOVAPLAN_EXTRAS=dev . "$(dirname "$0")/_setup.sh"
+NOVAPLAN_WITH_BROWSER=1 NOVAPLAN_EXTRAS="${NOVAPLAN_EXTRAS:-dev,models}" . "$(dirname "$0")/_setup.sh"
 echo "[test] ruff" >&2
 ruff check novaplan_core app tests
 echo "[test] mypy" >&2
