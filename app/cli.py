@@ -6,11 +6,15 @@ Progress goes to stderr; with ``--json`` the last stdout line is one JSON object
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
+import signal
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
@@ -27,9 +31,40 @@ from novaplan_core.backends.registry import (
 from novaplan_core.config import NovaPlanConfig, PlannerConfig
 from novaplan_core.errors import NovaPlanError
 
+EXIT_EPISODE_ERROR = 3
+"""Exit status of ``novaplan run`` when an episode ended in an error (2 is a usage or setup error)."""
+
 
 def _progress(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def _on_stop_signals(first: Callable[[], None]) -> Iterator[None]:
+    """SIGTERM is handled like SIGINT: the first one calls ``first`` (a clean stop), a second raises
+    ``KeyboardInterrupt``. Previous handlers come back on exit; off the main thread this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    seen: list[int] = []
+
+    def handler(signum: int, _frame: object) -> None:
+        if seen:
+            raise KeyboardInterrupt
+        seen.append(signum)
+        _progress(f"{signal.Signals(signum).name}: stopping (send it again to quit at once)")
+        first()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _raise_interrupt() -> None:
+    raise KeyboardInterrupt
 
 
 def _config(args: argparse.Namespace) -> NovaPlanConfig:
@@ -78,7 +113,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
     world: SimWorld | None = None
     episodes = []
+    interrupted = threading.Event()
     for k in range(args.episodes):
+        if interrupted.is_set():
+            break
         seed = args.seed + k
         task = make_task(args.task, seed)
         world = world_for(task, seed, world)
@@ -90,21 +128,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
                                progress=progress, listeners=[bar], planner=make_planner(args.vlm, task.goal, cfg),
                                **_backends(args, cfg, world))
-        res = runner.run()
+        def stop(runner: EpisodeRunner = runner) -> None:
+            interrupted.set()
+            runner.stop_event.set()
+
+        with _on_stop_signals(stop):
+            res = runner.run()  # a stop signal aborts it cleanly: its log and summary are written
         note = f" ({res.error})" if res.error else ""
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
                   f"{res.steps_completed}/{res.steps_total} steps, {res.wall_s:.1f} s{note}")
-        episodes.append(res.to_json())
+        episodes.append({**res.to_json(), "error": res.error})
     rate = sum(e["success"] for e in episodes) / len(episodes)
-    summary = {"task": args.task, "seed": args.seed, "episodes": episodes, "success_rate": rate}
+    errors = sum(e["error"] is not None for e in episodes)
+    summary = {"task": args.task, "seed": args.seed, "episodes": episodes, "success_rate": rate, "errors": errors}
     if args.json:
         print(json.dumps(summary))
     else:
         for e in episodes:
+            note = f" (error: {e['error']})" if e["error"] else ""
             print(f"{e['episode_id']}: {'success' if e['success'] else 'failure'} "
-                  f"{e['steps_completed']}/{e['steps_total']} in {e['wall_s']} s -> {e['dir']}")
+                  f"{e['steps_completed']}/{e['steps_total']} in {e['wall_s']} s -> {e['dir']}{note}")
         print(f"success rate {rate:.2f}")
-    return 0
+    # An episode that ended in an error (a backend failure, an abort, a refused trajectory) is a fault of
+    # the run, not a task outcome: the exit status says so (a plain task failure still exits 0).
+    return EXIT_EPISODE_ERROR if errors else 0
 
 
 def cmd_console(args: argparse.Namespace) -> int:
@@ -122,7 +169,9 @@ def cmd_console(args: argparse.Namespace) -> int:
                      api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
                      injections=parse_injections(args.inject))
     stream = None
+    signals = contextlib.ExitStack()
     try:
+        signals.enter_context(_on_stop_signals(_raise_interrupt))  # SIGTERM as SIGINT: both reach app.stop()
         if args.rerun is not None:
             from app.console_rerun import ConsoleRerunStream
 
@@ -143,6 +192,7 @@ def cmd_console(args: argparse.Namespace) -> int:
         app.stop()
         if stream is not None:
             stream.close()
+        signals.close()
     return 0
 
 

@@ -236,6 +236,8 @@ class ConsoleApp:
             RecoveryPanel(server, submit=submit, gate=gate, control=control),
         ]
         self._panels = {p.kind: p for p in panels}
+        for panel in panels:  # the pending decision's folder moves up under the Decision folder
+            panel.pending_order = self._decisions.pending_order
         self._replay = ReplayPanel(server, self._runs_root, self._world.model)
         add_layer_controls(server, self._scene)
         self._pump.start()
@@ -390,6 +392,7 @@ class ConsoleApp:
         for panel in self._panels.values():
             panel.show_event(event)
         if event.kind == "observation":
+            rollouts.new_step(event.step)
             scene.show_observation(data["obs"])
             scene.sync_robot()
             if self._grasp_view is not None:

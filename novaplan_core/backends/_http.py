@@ -11,19 +11,30 @@ job) and what was expected:
 * a body that is not the JSON object the contract promises -> ``BackendPayloadError``.
 
 Every loop here is bounded: retries by a count, polling by a count and a deadline.
+
+One call, one deadline: ``request`` gives connect, every read and write, and every
+retry of one request a single total budget (``timeout_s``, or less when an outer
+``call_deadline`` is nearer). httpx's own timeouts are per socket operation, so a
+server trickling one byte every few seconds would never trip them; the clients
+made by ``deadline_client`` therefore cut every socket operation to what is left of
+the deadline in force (``DeadlineTransport``), headers and body alike.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import math
 import os
 import re
+import ssl
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import httpcore
 import httpx
 
 from novaplan_core.backends.protocols import ProgressCallback
@@ -40,6 +51,136 @@ _DETAIL_CHARS = 300
 _MIN_REQUEST_TIMEOUT_S = 0.2
 """A request issued close to a deadline still gets this long, seconds."""
 _SAFE_JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,128}$")
+_DEADLINE: contextvars.ContextVar[float | None] = contextvars.ContextVar("novaplan_http_deadline", default=None)
+"""The ``time.monotonic()`` instant the current backend call must be done by (None: no deadline)."""
+
+
+@contextlib.contextmanager
+def call_deadline(budget_s: float | None = None, *, at: float | None = None) -> Iterator[float | None]:
+    """Run the block under one total deadline (the nearer of this one and any outer one).
+
+    Every socket operation of a ``deadline_client`` inside the block is cut to what is left,
+    so connect + reads + retries together end by the deadline. Yields the deadline in force.
+
+    Args:
+        budget_s: seconds from now; None: no new budget.
+        at: an absolute ``time.monotonic()`` instant instead of (or besides) ``budget_s``.
+    """
+    candidates = [d for d in (_DEADLINE.get(), at, None if budget_s is None else time.monotonic() + budget_s)
+                  if d is not None]
+    deadline = min(candidates) if candidates else None
+    token = _DEADLINE.set(deadline)
+    try:
+        yield deadline
+    finally:
+        _DEADLINE.reset(token)
+
+
+def deadline_left() -> float | None:
+    """Seconds left before the deadline in force (may be <= 0), None when there is none."""
+    deadline = _DEADLINE.get()
+    return None if deadline is None else deadline - time.monotonic()
+
+
+def _cut(timeout: float | None, what: str, errors: Any) -> float | None:
+    """``timeout`` cut to the time left before the call deadline; raises ``errors``' timeout when none is left."""
+    left = deadline_left()
+    if left is None:
+        return timeout
+    if left <= 0.0:
+        error = {"connect": errors.ConnectTimeout, "write": errors.WriteTimeout}.get(what, errors.ReadTimeout)
+        raise error(f"call deadline passed before the {what}")
+    return left if timeout is None else min(timeout, left)
+
+
+class _DeadlineStream:
+    """A network stream (httpcore's interface) whose every read and write ends by the call deadline."""
+
+    def __init__(self, inner: Any, errors: Any):
+        self._inner = inner
+        self._errors = errors
+
+    def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        return self._inner.read(max_bytes, _cut(timeout, "read", self._errors))
+
+    def write(self, buffer: bytes, timeout: float | None = None) -> None:
+        self._inner.write(buffer, _cut(timeout, "write", self._errors))
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def start_tls(self, ssl_context: ssl.SSLContext, server_hostname: str | None = None,
+                  timeout: float | None = None) -> Any:
+        inner = self._inner.start_tls(ssl_context, server_hostname, _cut(timeout, "connect", self._errors))
+        return _DeadlineStream(inner, self._errors)
+
+    def get_extra_info(self, info: str) -> Any:
+        return self._inner.get_extra_info(info)
+
+
+class _DeadlineBackend:
+    """A network backend (httpcore's interface) with every connect, read and write cut to the call deadline."""
+
+    def __init__(self, inner: Any, errors: Any):
+        self._inner = inner
+        self._errors = errors
+
+    def connect_tcp(self, host: str, port: int, timeout: float | None = None, local_address: str | None = None,
+                    socket_options: Iterable[Any] | None = None) -> Any:
+        inner = self._inner.connect_tcp(host, port, _cut(timeout, "connect", self._errors), local_address,
+                                        socket_options)
+        return _DeadlineStream(inner, self._errors)
+
+    def connect_unix_socket(self, path: str, timeout: float | None = None,
+                            socket_options: Iterable[Any] | None = None) -> Any:
+        inner = self._inner.connect_unix_socket(path, _cut(timeout, "connect", self._errors), socket_options)
+        return _DeadlineStream(inner, self._errors)
+
+    def sleep(self, seconds: float) -> None:
+        self._inner.sleep(seconds)
+
+
+def _install_deadline(transport: Any, core: Any) -> None:
+    """Wrap the network backend of ``transport``'s connection pool (``core``: httpcore or httpcore2).
+
+    httpx has no public hook for the network layer, so this swaps the pool's
+    ``_network_backend`` (one private attribute, checked here so an upgrade that moves it
+    fails loudly; ``tests/test_backend_deadlines.py`` checks a trickling server is cut off).
+    """
+    pool = getattr(transport, "_pool", None)
+    inner = getattr(pool, "_network_backend", None)
+    if not isinstance(inner, core.NetworkBackend):
+        raise ConfigError(f"{core.__name__} changed: the call deadline cannot reach the connection pool's network "
+                          "backend; pin httpx 0.29 / httpcore 1.0 (httpx2/httpcore2 2.18) or update backends/_http.py")
+    pool._network_backend = _DeadlineBackend(inner, core)  # type: ignore[union-attr]
+
+
+class DeadlineTransport(httpx.HTTPTransport):
+    """``httpx.HTTPTransport`` whose connects, reads and writes all end by the ``call_deadline`` in force."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(**kwargs)
+        _install_deadline(self, httpcore)
+
+
+def deadline_client(**kwargs: Any) -> httpx.Client:
+    """An ``httpx.Client`` (``kwargs`` passed on) whose requests end by the ``call_deadline`` in force."""
+    return httpx.Client(transport=DeadlineTransport(), **kwargs)
+
+
+def openai_http_client(**kwargs: Any) -> Any:
+    """``deadline_client`` for the ``openai`` package, in the httpx flavour it was built on.
+
+    openai 3.x ships on ``httpx2``/``httpcore2`` (older releases on ``httpx``/``httpcore``).
+    """
+    try:
+        import httpcore2 as core
+        import httpx2 as flavour
+    except ImportError:  # an openai release on plain httpx
+        core, flavour = httpcore, httpx  # type: ignore[misc]
+    transport = flavour.HTTPTransport()
+    _install_deadline(transport, core)
+    return flavour.Client(transport=transport, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -176,7 +317,9 @@ def request(
         url: absolute URL.
         service: service name for error messages (e.g. ``"novaplan video"``).
         retry: how often and how long to retry connection errors and 5xx answers.
-        timeout_s: per-attempt timeout, seconds (cut to what is left before ``deadline``).
+        timeout_s: total budget of this request, seconds: connect, reads, writes and every retry
+            (cut to what is left before ``deadline`` or an outer ``call_deadline``). Give ``http``
+            a ``deadline_client`` so a server trickling bytes is cut off too.
         deadline: optional ``time.monotonic()`` instant after which nothing more is tried.
         **kwargs: passed to ``httpx.Client.request`` (``json=...`` etc.).
 
@@ -185,38 +328,40 @@ def request(
 
     Raises:
         BackendUnavailable: the server could not be reached on any attempt.
-        BackendTimeout: an attempt timed out reading the answer, or ``deadline`` passed.
+        BackendTimeout: an attempt timed out reading the answer, or the deadline passed.
         BackendError: the server answered 5xx on every attempt.
     """
     attempts = retry.retries + 1
     failure = ""
     last_5xx: httpx.Response | None = None
-    for attempt in range(attempts):
-        timeout = timeout_s
-        if deadline is not None:
-            left = deadline - time.monotonic()
+    start = time.monotonic()
+    total = start + timeout_s
+    if deadline is not None:
+        total = min(total, max(deadline, start + _MIN_REQUEST_TIMEOUT_S))
+    with call_deadline(at=total) as in_force:
+        end = total if in_force is None else in_force
+        for attempt in range(attempts):
+            left = end - time.monotonic()
             if left <= 0.0:
-                raise BackendTimeout(f"{service}: gave up on {method} {url}: wait budget used up ({failure or 'no answer yet'})")
-            timeout = max(_MIN_REQUEST_TIMEOUT_S, min(timeout_s, left))
-        try:
-            response = http.request(method, url, timeout=timeout, **kwargs)
-        except httpx.ConnectTimeout as exc:
-            failure, last_5xx = f"connect timeout after {timeout:.1f} s ({exc})", None
-        except httpx.TimeoutException as exc:
-            raise BackendTimeout(
-                f"{service}: {method} {url} did not answer within {timeout:.1f} s ({type(exc).__name__})"
-            ) from exc
-        except httpx.TransportError as exc:
-            failure, last_5xx = f"{type(exc).__name__}: {exc}", None
-        else:
-            if response.status_code < 500:
-                return response
-            failure, last_5xx = f"HTTP {response.status_code}: {server_detail(response)}", response
-        if attempt + 1 < attempts:
-            pause = retry.delay(attempt)
-            if deadline is not None:
-                pause = min(pause, max(0.0, deadline - time.monotonic()))
-            time.sleep(pause)
+                raise BackendTimeout(f"{service}: gave up on {method} {url} after {time.monotonic() - start:.1f} s: "
+                                     f"the call's deadline passed ({failure or 'no answer yet'})")
+            try:
+                response = http.request(method, url, timeout=left, **kwargs)
+            except httpx.ConnectTimeout as exc:
+                failure, last_5xx = f"connect timeout after {time.monotonic() - start:.1f} s ({exc})", None
+            except httpx.TimeoutException as exc:
+                raise BackendTimeout(
+                    f"{service}: {method} {url} did not answer within {time.monotonic() - start:.1f} s "
+                    f"(one deadline for connect, reads and retries: {timeout_s:g} s; {type(exc).__name__})"
+                ) from exc
+            except httpx.TransportError as exc:
+                failure, last_5xx = f"{type(exc).__name__}: {exc}", None
+            else:
+                if response.status_code < 500:
+                    return response
+                failure, last_5xx = f"HTTP {response.status_code}: {server_detail(response)}", response
+            if attempt + 1 < attempts:
+                time.sleep(min(retry.delay(attempt), max(0.0, end - time.monotonic())))
     if last_5xx is not None:
         raise BackendError(f"{service}: {method} {url} failed after {attempts} attempt(s): {failure}")
     raise BackendUnavailable(f"{service}: cannot reach {url} after {attempts} attempt(s): {failure}")

@@ -5,9 +5,15 @@ lives in ``FIELDS`` so a server variant is one edit away):
 
 * Transport: one ZMQ REQ socket connected to the server's REP socket (default
   ``tcp://127.0.0.1:5556``, or ``$NOVAPLAN_GRASPGEN_ENDPOINT``). Each message is one
-  msgpack frame; numpy arrays use msgpack-numpy's ext dicts (the server calls
-  ``msgpack_numpy.patch()``; this client passes ``msgpack_numpy.encode``/``decode`` as
-  hooks instead, so importing it patches nothing globally).
+  msgpack frame of at most ``max_message_bytes`` (``zmq.MAXMSGSIZE``: a larger reply
+  drops the connection instead of filling memory). Numpy arrays travel as msgpack-numpy's
+  records (the server calls ``msgpack_numpy.patch()``): a map ``{b"nd": True, b"type":
+  "<f4", b"kind": b"", b"shape": [G, 4, 4], b"data": <bytes>}``. This client writes and
+  reads those records itself and never calls ``msgpack_numpy.decode``, which unpickles
+  records of kind ``b"O"`` (code from the network). ``unpack`` builds arrays only from
+  an allow-listed numeric dtype, a shape of non-negative integers and exactly
+  ``prod(shape) * itemsize`` data bytes (``numpy.frombuffer``); anything else is a
+  ``BackendPayloadError``.
 * ``{"action": "health"}`` -> ``{"status": "ok"}``.
 * ``{"action": "metadata"}`` -> ``{"gripper_name", "model_name", "gripper_config", "scale"}``.
 * ``{"action": "infer", "point_cloud": (N, 3) float32, "num_grasps", "topk_num_grasps",
@@ -37,14 +43,16 @@ Frames and conventions (assumptions, each adjustable):
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
-import msgpack_numpy
 import numpy as np
 import zmq
 
@@ -68,6 +76,14 @@ _ROT_TOL = 1e-2
 _WIDTH_POINTS = 2000
 """At most this many cloud points are used to measure widths."""
 _MIN_POINTS = 10
+DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+"""Largest reply accepted (``zmq.MAXMSGSIZE``), bytes: 5000 grasps are 0.3 MB, so this is generous."""
+ALLOWED_DTYPES = frozenset(np.dtype(t).str for t in (
+    "?", "i1", "u1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8",
+    ">i2", ">u2", ">i4", ">u4", ">i8", ">u8", ">f2", ">f4", ">f8"))
+"""Array dtypes a reply may carry (numpy's ``dtype.str``): booleans, integers and floats only."""
+_DTYPE_RE = re.compile(r"^[<>|=][biuf][1248]$")
+_MAX_NDIM = 8
 
 
 @dataclass(frozen=True)
@@ -106,14 +122,78 @@ class GraspGenMetadata:
     """The whole metadata reply."""
 
 
+def _encode(obj: Any) -> Any:
+    """msgpack ``default`` hook: a numeric numpy array or scalar as msgpack-numpy's record."""
+    if isinstance(obj, np.ndarray | np.generic) and np.dtype(obj.dtype).str in ALLOWED_DTYPES:
+        arr = np.asarray(obj)
+        if isinstance(obj, np.generic):
+            return {b"nd": False, b"type": arr.dtype.str, b"data": arr.tobytes()}
+        return {b"nd": True, b"type": arr.dtype.str, b"kind": b"", b"shape": list(arr.shape),
+                b"data": np.ascontiguousarray(arr).tobytes()}
+    raise TypeError(f"cannot send {type(obj).__name__} (dtype {getattr(obj, 'dtype', None)}) to GraspGen; "
+                    f"allowed: numpy arrays of {sorted(ALLOWED_DTYPES)}, and msgpack's own types")
+
+
+def _dtype_of(record: dict) -> np.dtype:
+    descr = record.get(b"type")
+    kind = record.get(b"kind", b"")
+    if kind not in (b"", "") or not isinstance(descr, str) or not _DTYPE_RE.match(descr):
+        raise BackendPayloadError(f"GraspGen array record has type {descr!r} (kind {kind!r}); allowed: "
+                                  f"{sorted(ALLOWED_DTYPES)} (object and structured arrays are refused)")
+    dtype = np.dtype(descr)
+    if dtype.str not in ALLOWED_DTYPES:
+        raise BackendPayloadError(f"GraspGen array record has dtype {descr!r}; allowed: {sorted(ALLOWED_DTYPES)}")
+    return dtype
+
+
+def _decode(obj: dict) -> Any:
+    """msgpack ``object_hook``: an array record -> a read-only-free copy of its array; other maps as they are."""
+    if b"nd" not in obj:
+        if b"complex" in obj:
+            raise BackendPayloadError("GraspGen reply carries a complex-number record; none is part of the protocol")
+        return obj
+    data = obj.get(b"data")
+    if not isinstance(data, bytes):
+        raise BackendPayloadError(f"GraspGen array record data is {type(data).__name__}; expected bytes")
+    dtype = _dtype_of(obj)
+    if obj[b"nd"] is False:
+        if len(data) != dtype.itemsize:
+            raise BackendPayloadError(f"GraspGen scalar record of {dtype.str} has {len(data)} bytes; "
+                                      f"expected {dtype.itemsize}")
+        return np.frombuffer(data, dtype=dtype)[0]
+    if obj[b"nd"] is not True:
+        raise BackendPayloadError(f"GraspGen array record has nd={obj[b'nd']!r}; expected true or false")
+    shape = obj.get(b"shape")
+    if (not isinstance(shape, list | tuple) or len(shape) > _MAX_NDIM
+            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+        raise BackendPayloadError(f"GraspGen array record has shape {shape!r}; expected at most {_MAX_NDIM} "
+                                  "non-negative integers")
+    count = math.prod(shape)
+    if count * dtype.itemsize != len(data):
+        raise BackendPayloadError(f"GraspGen array record of shape {tuple(shape)} {dtype.str} needs "
+                                  f"{count * dtype.itemsize} bytes; it has {len(data)}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
 def pack(message: Any) -> bytes:
-    """One msgpack frame, numpy arrays as msgpack-numpy ext dicts."""
-    return msgpack.packb(message, default=msgpack_numpy.encode, use_bin_type=True)
+    """One msgpack frame, numpy arrays as msgpack-numpy's records (numeric dtypes only)."""
+    return msgpack.packb(message, default=_encode, use_bin_type=True)
 
 
 def unpack(frame: bytes) -> Any:
-    """Inverse of ``pack``; raises whatever msgpack raises on a bad frame."""
-    return msgpack.unpackb(frame, object_hook=msgpack_numpy.decode, raw=False)
+    """Inverse of ``pack``, as data only: no pickle, arrays only from checked records.
+
+    Raises:
+        BackendPayloadError: an array record with a refused dtype, a bad shape or the wrong byte count;
+            a frame that is not msgpack.
+    """
+    try:
+        return msgpack.unpackb(frame, object_hook=_decode, raw=False)
+    except BackendPayloadError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise BackendPayloadError(f"GraspGen frame of {len(frame)} bytes is not msgpack ({type(exc).__name__}: "
+                                  f"{exc})") from exc
 
 
 def offset_transform(tcp_offset_m: float, closing_yaw_rad: float = 0.0) -> np.ndarray:
@@ -160,6 +240,10 @@ class GraspGenZMQClient:
         endpoint: ZMQ endpoint; None reads ``$NOVAPLAN_GRASPGEN_ENDPOINT``, else ``tcp://127.0.0.1:5556``.
         timeout_s: wait for each reply (and for the connection on send), seconds, > 0.
         retries: extra attempts after a timeout, each on a fresh socket (>= 0).
+        deadline_s: total budget of one request with all its attempts, seconds; None:
+            ``timeout_s * (1 + retries)``.
+        max_message_bytes: largest reply accepted (``zmq.MAXMSGSIZE``), bytes (default
+            ``DEFAULT_MAX_MESSAGE_BYTES``).
         tcp_offset_m: GraspGen grasp-frame origin to our TCP along +Z, metres (module docstring).
         closing_yaw_rad: yaw about +Z from GraspGen's closing axis to ours, radians.
         num_grasps: grasps the server samples per inference pass (before its top-k).
@@ -171,7 +255,8 @@ class GraspGenZMQClient:
     def __init__(
         self, endpoint: str | None = None, timeout_s: float = 10.0, retries: int = 1, *,
         tcp_offset_m: float = TCP_OFFSET_M, closing_yaw_rad: float = 0.0, num_grasps: int = 5000,
-        infer_options: Mapping[str, Any] | None = None,
+        infer_options: Mapping[str, Any] | None = None, deadline_s: float | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
         if not np.isfinite(timeout_s) or timeout_s <= 0:
             raise ConfigError(f"GraspGen timeout_s={timeout_s}; expected a finite value > 0 s")
@@ -180,6 +265,12 @@ class GraspGenZMQClient:
         if not np.isfinite(tcp_offset_m) or not np.isfinite(closing_yaw_rad):
             raise ConfigError(f"GraspGen tcp_offset_m={tcp_offset_m}, closing_yaw_rad={closing_yaw_rad}; "
                                "expected finite values")
+        if deadline_s is not None and not (np.isfinite(deadline_s) and deadline_s > 0):
+            raise ConfigError(f"GraspGen deadline_s={deadline_s}; expected a finite value > 0 s, or None")
+        if int(max_message_bytes) < 1024:
+            raise ConfigError(f"GraspGen max_message_bytes={max_message_bytes}; expected >= 1024 bytes")
+        self.deadline_s = float(deadline_s) if deadline_s is not None else float(timeout_s) * (int(retries) + 1)
+        self.max_message_bytes = int(max_message_bytes)
         self.endpoint = endpoint or os.environ.get(ENDPOINT_ENV) or DEFAULT_ENDPOINT
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
@@ -199,6 +290,7 @@ class GraspGenZMQClient:
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.IMMEDIATE, 1)  # send waits for a live connection instead of queueing
             s.setsockopt(zmq.SNDTIMEO, int(self.timeout_s * 1000))
+            s.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
             try:
                 s.connect(self.endpoint)
             except zmq.ZMQError as exc:
@@ -220,18 +312,23 @@ class GraspGenZMQClient:
         Raises:
             BackendUnavailable: no connection to the endpoint within ``timeout_s`` on any attempt.
             BackendTimeout: no reply within ``timeout_s`` on each of the 1 + ``retries`` attempts.
-            BackendPayloadError: the reply is not a msgpack dict.
+            BackendPayloadError: the reply is not a msgpack dict, or carries a refused array record.
             BackendError: the server answered ``{"error": ...}``.
         """
         action = message.get(FIELDS.action, "?")
         frame = pack(message)
         lost = "no reply"
+        raw: bytes | None = None
         with self._lock:
+            end = time.monotonic() + self.deadline_s
             for _attempt in range(self.retries + 1):
+                wait_ms = int(min(self.timeout_s, end - time.monotonic()) * 1000)
+                if wait_ms <= 0:
+                    break
                 sock = self._socket()
                 try:
                     sock.send(frame)
-                    if sock.poll(int(self.timeout_s * 1000), zmq.POLLIN):
+                    if sock.poll(wait_ms, zmq.POLLIN):
                         raw = sock.recv()
                         break
                 except zmq.Again:
@@ -243,18 +340,17 @@ class GraspGenZMQClient:
                     raise BackendUnavailable(f"GraspGen at {self.endpoint}: socket error on {action!r} ({exc})") from exc
                 self._drop_socket()
                 lost = "no reply"
-            else:
-                what = f"GraspGen at {self.endpoint}: {lost} to {action!r} within {self.timeout_s:g} s " \
-                       f"on {self.retries + 1} attempt(s)"
+            if raw is None:
+                what = (f"GraspGen at {self.endpoint}: {lost} to {action!r} within {self.timeout_s:g} s per attempt "
+                        f"and {self.deadline_s:g} s in all, on up to {self.retries + 1} attempt(s)")
                 self._healthy = False  # check health again before the next inference
                 if lost == "no connection":
                     raise BackendUnavailable(what + "; is the server running and the endpoint right?")
-                raise BackendTimeout(what)
+                raise BackendTimeout(what + f" (a reply over max_message_bytes={self.max_message_bytes} is dropped)")
         try:
             reply = unpack(raw)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise BackendPayloadError(
-                f"GraspGen at {self.endpoint}: reply to {action!r} is not msgpack ({exc})") from exc
+        except BackendPayloadError as exc:
+            raise BackendPayloadError(f"GraspGen at {self.endpoint}: reply to {action!r}: {exc}") from exc
         if not isinstance(reply, dict):
             raise BackendPayloadError(
                 f"GraspGen at {self.endpoint}: reply to {action!r} is a {type(reply).__name__}; expected a dict")

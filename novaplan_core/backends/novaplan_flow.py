@@ -25,6 +25,7 @@ from novaplan_core.backends import media
 from novaplan_core.backends._http import (
     JobServicePolicies,
     check_timeout,
+    deadline_client,
     join_url,
     json_object,
     poll_job,
@@ -76,7 +77,7 @@ class NovaPlanObjectFlowClient(JobServicePolicies):
 
     Attributes:
         base_url: service root; None reads ``NOVAPLAN_OBJECT_FLOW_SERVER_URL``, else ``http://127.0.0.1:7001``.
-        timeout_s: per-request timeout, seconds.
+        timeout_s: total budget of one HTTP request (connect, reads, retries), seconds.
         poll_initial_s: first sleep between status polls, seconds (grows x1.5).
         poll_max_s: largest sleep between status polls, seconds.
         max_wait_s: budget from submission to a terminal job status, seconds.
@@ -134,7 +135,7 @@ class NovaPlanObjectFlowClient(JobServicePolicies):
             "depth_factor": DEPTH_FACTOR_M,
             "intrinsics": _intrinsics_list(intrinsics),
         }
-        with httpx.Client() as http:
+        with deadline_client() as http:
             job_id, _ = self._run_job(http, "depth_estimation", body, progress)
             depth = self._array(http, job_id, "depths")
         if depth.ndim == 4 and depth.shape[3] == 1:
@@ -177,7 +178,7 @@ class NovaPlanObjectFlowClient(JobServicePolicies):
             "intrinsics": _intrinsics_list(intrinsics),
             "mask_prompt": mask_prompt,
         }
-        with httpx.Client() as http:
+        with deadline_client() as http:
             job_id, record = self._run_job(http, "flow_extraction", body, progress)
             coords = self._array(http, job_id, "coords_3d")
             vis = self._array(http, job_id, "visibilities")

@@ -22,11 +22,17 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-import httpx
 import numpy as np
 
 from novaplan_core.backends import media
-from novaplan_core.backends._http import RetryPolicy, check_timeout, json_object, request, server_detail
+from novaplan_core.backends._http import (
+    RetryPolicy,
+    check_timeout,
+    deadline_client,
+    json_object,
+    request,
+    server_detail,
+)
 from novaplan_core.backends.protocols import HandFrame
 from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import BackendContractError, BackendError, BackendPayloadError, ConfigError
@@ -50,7 +56,7 @@ class NovaPlanHandFlowClient:
     Attributes:
         url: the /predict endpoint; None reads ``NOVAPLAN_HAND_FLOW_SERVER_URL``, else
             ``http://127.0.0.1:8080/predict``; a URL without ``/predict`` gets it appended.
-        timeout_s: timeout of the (synchronous) prediction request, seconds.
+        timeout_s: total budget of the (synchronous) prediction request: connect, reads, retries, seconds.
         retries: extra attempts on connection errors and HTTP 5xx.
         retry_backoff_s: sleep before the first retry, seconds (doubles per retry, capped at 4 s).
         batch_size: HaMeR batch size (>= 1); None leaves the server default (8).
@@ -117,7 +123,7 @@ class NovaPlanHandFlowClient:
         url = str(self.url)
         retry = RetryPolicy(retries=self.retries, backoff_s=self.retry_backoff_s,
                             backoff_max_s=max(4.0, self.retry_backoff_s))
-        with httpx.Client() as http:
+        with deadline_client() as http:
             response = request(http, "POST", url, service=_SERVICE, retry=retry, timeout_s=self.timeout_s, json=body)
         detail = f"POST {url} answered HTTP {response.status_code}: {server_detail(response)}"
         if response.status_code in (400, 422):

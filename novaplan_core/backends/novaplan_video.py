@@ -29,6 +29,7 @@ from novaplan_core.backends import media
 from novaplan_core.backends._http import (
     JobServicePolicies,
     check_timeout,
+    deadline_client,
     join_url,
     json_object,
     poll_job,
@@ -64,7 +65,8 @@ class NovaPlanVideoClient(JobServicePolicies):
 
     Attributes:
         base_url: service root; None reads ``NOVAPLAN_VIDEO_SERVER_URL``, else ``http://127.0.0.1:7000``.
-        timeout_s: per-request timeout, seconds (the /health check uses at most 10 s).
+        timeout_s: total budget of one HTTP request (connect, reads, retries), seconds (the /health
+            check uses at most 10 s).
         poll_initial_s: first sleep between status polls, seconds.
         poll_max_s: largest sleep between status polls, seconds.
         max_wait_s: budget from submission to a terminal job status, seconds.
@@ -113,7 +115,7 @@ class NovaPlanVideoClient(JobServicePolicies):
             BackendContractError: ``contract_version`` < 3 or missing, or ``wan_full_inline_flow`` falsy.
         """
         if http is None:
-            with httpx.Client() as own:
+            with deadline_client() as own:
                 return self.check_health(own)
         url, response = self._get(http, "/health", timeout_s=min(self.timeout_s, HEALTH_TIMEOUT_MAX_S))
         if response.status_code != 200:
@@ -194,7 +196,7 @@ class NovaPlanVideoClient(JobServicePolicies):
             BackendPayloadError: an answer that does not match the contract.
         """
         body = self.payload(request)
-        with httpx.Client() as http:
+        with deadline_client() as http:
             report(progress, "health", 0.0)
             self.check_health(http)
             submit_url = self._url("/submit")

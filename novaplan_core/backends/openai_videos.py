@@ -30,7 +30,7 @@ import httpx
 import numpy as np
 import openai
 
-from novaplan_core.backends._http import first_env
+from novaplan_core.backends._http import call_deadline, deadline_client, first_env, openai_http_client
 from novaplan_core.backends.openai_vlm import map_openai_error
 from novaplan_core.backends.protocols import GeneratedVideo, ProgressCallback, VideoRequest
 from novaplan_core.errors import (
@@ -63,7 +63,7 @@ class OpenAIVideosConfig:
     max_wait_s: float = 900.0
     """Bound on one ``generate`` call from submission to the last finished job, seconds."""
     request_timeout_s: float = 60.0
-    """Timeout of each HTTP request (submit, poll, download), seconds."""
+    """Total budget of each HTTP request (submit, poll, download) with its retries, seconds."""
     max_retries: int = 2
     send_extensions: bool = True
     """Send vLLM-Omni's width/height/num_frames/fps/seed/negative_prompt fields (off for OpenAI's own API)."""
@@ -124,11 +124,12 @@ class _OpenAITransport:
     def __init__(self, cfg: OpenAIVideosConfig):
         self.cfg = cfg
         self.client = openai.OpenAI(base_url=cfg.base_url, api_key=cfg.api_key,
-                                    timeout=cfg.request_timeout_s, max_retries=cfg.max_retries)
+                                    timeout=cfg.request_timeout_s, max_retries=cfg.max_retries,
+                                    http_client=openai_http_client(timeout=cfg.request_timeout_s))
 
     def _call(self, what: str, fn: Any, *args: Any, job: bool = True, **kwargs: Any) -> Any:
         try:
-            with warnings.catch_warnings():
+            with call_deadline(self.cfg.request_timeout_s), warnings.catch_warnings():
                 warnings.simplefilter("ignore", DeprecationWarning)
                 # vLLM-Omni sends integer error codes where the Sora types say str: pydantic complains.
                 warnings.filterwarnings("ignore", message="Pydantic serializer warnings", category=UserWarning)
@@ -141,6 +142,9 @@ class _OpenAITransport:
         except openai.OpenAIError as exc:
             raise map_openai_error(exc, what, self.cfg.model, self.cfg.request_timeout_s,
                                    self.cfg.max_retries) from exc
+        except (ValueError, TypeError) as exc:  # a 200 whose body is not JSON (or not UTF-8)
+            raise BackendPayloadError(f"{what} answered with a body that is not the JSON the Videos API "
+                                      f"promises ({type(exc).__name__}: {str(exc)[:120]})") from exc
 
     def create(self, fields: dict, png: bytes, extra: dict, what: str) -> dict:
         return self._call(what, self.client.videos.create, **fields, job=False,
@@ -158,10 +162,15 @@ class _HttpxTransport:
 
     def __init__(self, cfg: OpenAIVideosConfig):
         self.cfg = cfg
-        self.client = httpx.Client(base_url=cfg.base_url.rstrip("/") + "/", timeout=cfg.request_timeout_s,
-                                   headers={"Authorization": f"Bearer {cfg.api_key}"})
+        self.client = deadline_client(base_url=cfg.base_url.rstrip("/") + "/", timeout=cfg.request_timeout_s,
+                                      headers={"Authorization": f"Bearer {cfg.api_key}"})
 
     def _send(self, what: str, method: str, path: str, job: bool = True, **kwargs: Any) -> httpx.Response:
+        with call_deadline(self.cfg.request_timeout_s):
+            return self._send_once(what, method, path, job, **kwargs)
+
+    def _send_once(self, what: str, method: str, path: str, job: bool, **kwargs: Any) -> httpx.Response:
+        """``_send`` under its deadline: bounded retries, then the answer mapped to our errors."""
         for attempt in range(self.cfg.max_retries + 1):
             try:
                 resp = self.client.request(method, path, **kwargs)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import base64
 import json
 import re
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +27,7 @@ import cv2
 import numpy as np
 import openai
 
-from novaplan_core.backends._http import first_env
+from novaplan_core.backends._http import call_deadline, deadline_left, first_env, openai_http_client
 from novaplan_core.backends.schemas import validate_against
 from novaplan_core.errors import (
     BackendError,
@@ -54,9 +55,12 @@ class OpenAIVLMConfig:
     """Server root including ``/v1`` (``http://127.0.0.1:8000/v1``); None = the OpenAI API."""
     api_key: str = field(default="EMPTY", repr=False)
     timeout_s: float = 60.0
-    """Per-request timeout, seconds (each retry gets the full budget)."""
+    """Total budget of one ``complete_json`` call, seconds: connect, every read (a trickling server
+    is cut off), the retries and the corrective turn together."""
     max_retries: int = 2
-    """Retries of the openai client on connection errors, timeouts, 408/409/429 and 5xx."""
+    """Retries on connection errors, timeouts, 408/409/429 and 5xx, within ``timeout_s``."""
+    retry_backoff_s: float = 0.5
+    """Sleep before the first retry, seconds; doubles per retry (never past the deadline)."""
     temperature: float | None = None
     """Sampling temperature; None leaves the server default."""
     max_tokens: int | None = None
@@ -139,8 +143,8 @@ class OpenAICompatibleVLM:
         base_url: server root with ``/v1``; default from the environment (module docstring).
         model: model id as the server names it; default ``NOVAPLAN_VLM_MODEL``.
         api_key: bearer key; default from the environment, else ``EMPTY``.
-        timeout_s: per-request timeout, seconds.
-        max_retries: transport-level retries done by the openai client.
+        timeout_s: total budget of one ``complete_json`` call (connect, reads, retries), seconds.
+        max_retries: retries of connection errors, timeouts and 408/409/429/5xx answers.
         temperature, max_tokens, response_format: see ``OpenAIVLMConfig``.
     """
 
@@ -152,8 +156,10 @@ class OpenAICompatibleVLM:
         self.config = OpenAIVLMConfig.resolve(base_url, model, api_key, timeout_s=float(timeout_s),
                                               max_retries=int(max_retries), temperature=temperature,
                                               max_tokens=max_tokens, response_format=response_format)
+        # Retries are ours (``_chat``), so that they stay inside the call's one deadline.
         self._client = openai.OpenAI(base_url=self.config.base_url, api_key=self.config.api_key,
-                                     timeout=self.config.timeout_s, max_retries=self.config.max_retries)
+                                     timeout=self.config.timeout_s, max_retries=0,
+                                     http_client=openai_http_client(timeout=self.config.timeout_s))
         self.url = str(self._client.base_url).rstrip("/")
 
     def __repr__(self) -> str:
@@ -184,6 +190,11 @@ class OpenAICompatibleVLM:
         content += [{"type": "image_url", "image_url": {"url": png_data_url(im)}} for im in images]
         messages: list[dict] = [{"role": "system", "content": system or DEFAULT_SYSTEM},
                                 {"role": "user", "content": content}]
+        with call_deadline(self.config.timeout_s):
+            return self._complete(messages, public, schema)
+
+    def _complete(self, messages: list[dict], public: dict, schema: dict) -> dict:
+        """The ask-check-correct loop of ``complete_json`` (under its deadline)."""
         for attempt in range(2):
             reply, finish = self._chat(messages, public)
             try:
@@ -217,16 +228,47 @@ class OpenAICompatibleVLM:
             kwargs["temperature"] = cfg.temperature
         if cfg.max_tokens is not None:
             kwargs["max_tokens"] = cfg.max_tokens
-        try:
-            resp = self._client.chat.completions.create(model=cfg.model, messages=messages, **kwargs)  # type: ignore[arg-type]
-        except openai.OpenAIError as exc:
-            raise map_openai_error(exc, f"VLM {cfg.model!r} at {self.url}", cfg.model, cfg.timeout_s,
-                                   cfg.max_retries) from exc
-        choices = getattr(resp, "choices", None) or []
-        if not choices:
-            raise BackendPayloadError(f"VLM {cfg.model!r} at {self.url} answered without choices; "
-                                      "expected choices[0].message.content")
-        return choices[0].message.content, choices[0].finish_reason
+        what = f"VLM {cfg.model!r} at {self.url}"
+        for attempt in range(cfg.max_retries + 1):
+            left = deadline_left()
+            try:
+                if left is not None and left <= 0.0:
+                    raise BackendTimeout(f"{what} did not answer within {cfg.timeout_s:g} s (one deadline for "
+                                         f"connect, reads and {attempt + 1} attempt(s))")
+                timeout = left if left is not None else cfg.timeout_s
+                resp = self._client.chat.completions.create(model=cfg.model, messages=messages,  # type: ignore[arg-type]
+                                                            timeout=timeout, **kwargs)
+            except openai.OpenAIError as exc:
+                left = deadline_left()
+                if (attempt < cfg.max_retries and _retriable(exc) and (left is None or left > 0.0)):
+                    time.sleep(min(cfg.retry_backoff_s * 2.0**attempt, max(0.0, left or 0.0)))
+                    continue
+                raise map_openai_error(exc, what, cfg.model, cfg.timeout_s, attempt) from exc
+            except (ValueError, TypeError) as exc:  # a 200 whose body is not JSON (or not UTF-8)
+                raise BackendPayloadError(f"{what} answered HTTP 200 with a body that is not a JSON chat "
+                                          f"completion ({type(exc).__name__}: {str(exc)[:120]})") from exc
+            return _first_choice(resp, what)
+        raise BackendError("unreachable")  # pragma: no cover  (the loop returns or raises)
+
+
+def _retriable(exc: Exception) -> bool:
+    """Connection errors, timeouts and 408/409/429/5xx answers are worth another attempt."""
+    if isinstance(exc, openai.APIConnectionError):  # APITimeoutError is one
+        return True
+    return isinstance(exc, openai.APIStatusError) and (exc.status_code in (408, 409, 429) or exc.status_code >= 500)
+
+
+def _first_choice(resp: Any, what: str) -> tuple[str | None, str | None]:
+    """(content, finish_reason) of a chat completion; ``BackendPayloadError`` when it has none."""
+    choices = getattr(resp, "choices", None)
+    if not isinstance(choices, list) or not choices:
+        raise BackendPayloadError(f"{what} answered without choices; expected choices[0].message.content")
+    message = getattr(choices[0], "message", None)
+    content = getattr(message, "content", None)
+    finish = getattr(choices[0], "finish_reason", None)
+    if message is None or not (content is None or isinstance(content, str)):
+        raise BackendPayloadError(f"{what}: choices[0].message.content is {type(content).__name__}; expected a string")
+    return content, finish if isinstance(finish, str) else None
 
 
 def _server_message(exc: openai.APIStatusError) -> str:
@@ -244,7 +286,8 @@ def _server_message(exc: openai.APIStatusError) -> str:
 def map_openai_error(exc: Exception, what: str, model: str | None, timeout_s: float, retries: int) -> BackendError:
     """Our error type for an ``openai`` exception raised while talking to ``what`` (a URL/model label)."""
     if isinstance(exc, openai.APITimeoutError):
-        return BackendTimeout(f"{what} did not answer within {timeout_s:g} s (tried {retries + 1} times)")
+        return BackendTimeout(f"{what} did not answer within {timeout_s:g} s (one deadline for connect, reads "
+                              f"and {retries + 1} attempt(s))")
     if isinstance(exc, openai.APIConnectionError):
         return BackendUnavailable(f"{what} is unreachable after {retries + 1} attempts: "
                                   f"{exc.__cause__ or exc}; is the server running at that URL?")
