@@ -75,7 +75,7 @@ class DecisionPanel:
         self.status = gui.add_markdown("**Not started**")
         self.control_order = self.status.order + 0.7
         """viser order for the per-client "Control" folder, just below the status."""
-        with gui.add_folder("Decision"):
+        with gui.add_folder("Decision") as folder:
             self.abort = gui.add_button("Abort", disabled=True, color="orange",
                                         hint="Answer the pending decision with abort: the episode ends.")
             self.auto_approve = gui.add_checkbox(
@@ -87,6 +87,8 @@ class DecisionPanel:
             self.pause = gui.add_button("Pause motion", icon=viser.Icon.PLAYER_PAUSE,
                                         hint="Hold the arm where it is (the motion resumes where it stopped).")
             self.start = gui.add_button("Start episode", disabled=True, visible=False)
+        self.pending_order = float(folder.order) + 0.5
+        """viser order of a pending decision's folder: right under this one, in view without scrolling."""
         self.abort.on_click(self._abort_clicked)
         self.pause.on_click(self._pause_clicked)
         self.auto_approve.on_update(lambda event: self._auto_changed(event, on_auto_approve))
@@ -135,16 +137,24 @@ class DecisionPanel:
 
 
 class RolloutChoicePanel(KindPanel):
-    """Approve the top rollout, pick or rescore another, ask for more, or regenerate (``choose_rollout``)."""
+    """Approve the top rollout, pick or rescore another, ask for more, or regenerate (``choose_rollout``).
+
+    Approve sends what the "Rollout ID" field shows: another candidate selected there is picked
+    (``KindPanel``). "More count" goes with "More rollouts" only.
+    """
+
+    TITLE = "rollout choice"
 
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate,
                  on_candidate: Callable[[int], None], control: ControlGate | None = None):
         super().__init__("choose_rollout", submit, gate)
         self._top: int | None = None
+        self._preselected: str | None = None
         gui = server.gui
-        with gui.add_folder("Rollout choice"):
-            self.approve = self.button(gui.add_button("Approve top rollout", disabled=True, color="green"),
-                                       lambda: Decision("approve", note="console: approve top rollout"))
+        with self.panel_folder(gui, "Rollout choice"):
+            self.approve = self.approve_button(gui, "Approve top rollout",
+                                               lambda: Decision("approve", note="console: approve top rollout"),
+                                               color="green")
             self.rollout = gui.add_dropdown("Rollout ID", (_NO_CANDIDATES,), disabled=True)
             self.pick = self.button(gui.add_button("Pick rollout", disabled=True), lambda: self._selected("pick"))
             self.rescore = self.button(gui.add_button("Rescore selected", disabled=True),
@@ -157,6 +167,22 @@ class RolloutChoicePanel(KindPanel):
         if control is not None:
             control.guard(self.count)
         self.rollout.on_update(lambda _: self._candidate_selected(on_candidate))
+        self.watch(self.rollout)
+
+    def has_fields(self) -> bool:
+        return True
+
+    def edits(self) -> list[str]:
+        value = str(self.rollout.value)
+        if self._request is None or self._preselected is None or value in (self._preselected, _NO_CANDIDATES):
+            return []
+        return [f"rollout {self._preselected} → {value}"]
+
+    def edited_decision(self) -> Decision | None:
+        return self._selected("pick")
+
+    def edited_label(self) -> str:
+        return f"Approve rollout {self.rollout.value}"
 
     def set_top(self, rollout_id: int | None) -> None:
         """The candidate to preselect in the dropdown (the best-scored one)."""
@@ -169,7 +195,9 @@ class RolloutChoicePanel(KindPanel):
         self.rollout.options = options
         default_id = request.default.rollout_id
         preselect = default_id if default_id in ids else self._top
+        self._preselected = None  # the fill below calls the watcher
         self.rollout.value = str(preselect) if preselect in ids else options[0]  # type: ignore[misc]
+        self._preselected = str(self.rollout.value)
         if payload.get("max_more"):
             self.count.max = int(payload["max_more"])
 
@@ -201,16 +229,19 @@ class RolloutChoicePanel(KindPanel):
 class MotionPanel(KindPanel):
     """Execute or reject the planned motion (``approve_motion``), with its safety report."""
 
+    TITLE = "motion"
+    CONTENT_EVENTS = frozenset({"trajectory_planned"})
+
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate):
         super().__init__("approve_motion", submit, gate)
         gui = server.gui
-        with gui.add_folder("Motion"):
+        with self.panel_folder(gui, "Motion"):
             self.safety = gui.add_markdown("", visible=False)
             self.ghost = gui.add_checkbox("Show ghost arm", True,
                                           hint="Translucent stick figures of the arm where the planned motion "
-                                               "grasps and releases.")
-            self.execute = self.button(gui.add_button("Execute motion", disabled=True, color="green"),
-                                       lambda: Decision("execute", note="console"))
+                                               "grasps and releases (display only).")
+            self.execute = self.approve_button(gui, "Execute motion", lambda: Decision("execute", note="console"),
+                                               color="green")
             self.reject = self.button(gui.add_button("Reject motion", disabled=True),
                                       lambda: Decision("reject", note="console: motion rejected"))
 
@@ -218,6 +249,9 @@ class MotionPanel(KindPanel):
         safety = request.payload.get("safety")
         self.safety.content = _safety_markdown(safety) or "**Safety check:** no report"
         self.safety.visible = True
+
+    def new_step(self, step: int) -> None:
+        self.safety.visible = False
 
     def enable(self, request: DecisionRequest) -> None:
         safety = request.payload.get("safety")

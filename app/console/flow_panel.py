@@ -72,18 +72,25 @@ def flow_markdown(payload: dict) -> str:
 class FlowPanel(KindPanel):
     """Keep the switching rule's flow, or force object or hand flow."""
 
+    TITLE = "flow"
+
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate):
         super().__init__("choose_flow", submit, gate)
         gui = server.gui
-        with gui.add_folder("Flow"):
+        with self.panel_folder(gui, "Flow"):
             self.info = gui.add_markdown("_No flow choice yet._")
             self.plot = gui.add_image(PLACEHOLDER, label="Rotation per frame pair", format="png", visible=False)
-            self.keep = self.button(gui.add_button("Keep flow", color="green", disabled=True),
-                                    lambda: Decision("approve", note="console: keep the switch's flow"))
+            self.keep = self.approve_button(gui, "Keep flow",
+                                            lambda: Decision("approve", note="console: keep the switch's flow"),
+                                            color="green")
             self.force_object = self.button(gui.add_button("Force object flow", disabled=True),
                                             lambda: Decision("force_object", note="console"))
             self.force_hand = self.button(gui.add_button("Force hand flow", disabled=True),
                                           lambda: Decision("force_hand", note="console"))
+
+    def new_step(self, step: int) -> None:
+        self.info.content = "_No flow choice yet._"
+        self.plot.visible = False
 
     def fill(self, request: DecisionRequest) -> None:
         payload = request.payload

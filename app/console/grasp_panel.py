@@ -44,7 +44,13 @@ def grasp_markdown(payload: dict) -> str:
 
 
 class GraspPanel(KindPanel):
-    """Keep the chosen grasp or pick another kept candidate (by index, or by clicking it in 3D)."""
+    """Keep the chosen grasp or pick another kept candidate (by index, or by clicking it in 3D).
+
+    "Keep grasp" sends what the "Grasp index" field shows: another index there is picked (``KindPanel``).
+    """
+
+    TITLE = "grasp"
+    CONTENT_EVENTS = frozenset({"grasps_proposed"})
 
     def __init__(self, server: viser.ViserServer, view: GraspView, *, submit: Callable[[Decision], None],
                  gate: Gate, control: ControlGate | None = None):
@@ -53,23 +59,51 @@ class GraspPanel(KindPanel):
         self._drawn: dict[str, int] | None = None
         self._filters: dict | None = None
         self._num_candidates = 0
+        self._chosen: int | None = None
         gui = server.gui
-        with gui.add_folder("Grasp"):
+        with self.panel_folder(gui, "Grasp"):
             self.info = gui.add_markdown("_No grasp choice yet._")
             self.legend = gui.add_markdown("", visible=False)
             self.show_filtered = gui.add_checkbox("Show filtered-out grasps", False)
             self.index = gui.add_number("Grasp index", 0, min=0, step=1, disabled=True,
                                         hint="A candidate that passed the filters; click one in 3D to fill this in.")
+            self.keep = self.approve_button(gui, "Keep grasp",
+                                            lambda: Decision("approve", note="console: keep the chosen grasp"),
+                                            color="green")
             self.pick = self.button(gui.add_button("Pick grasp", disabled=True), self._picked)
-            self.keep = self.button(gui.add_button("Keep grasp", color="green", disabled=True),
-                                    lambda: Decision("approve", note="console: keep the chosen grasp"))
         self._controls.append(self.index)
+        self.watch(self.index)
         if control is not None:
             control.guard(self.index)
         self.show_filtered.on_update(lambda _: view.set_show_filtered(bool(self.show_filtered.value)))
         view.on_pick = self._clicked_in_3d
 
-    def show_event(self, event: Any) -> None:
+    def has_fields(self) -> bool:
+        return True
+
+    def _index(self) -> int | None:
+        value = float(self.index.value)
+        return int(round(value)) if np.isfinite(value) else None
+
+    def edits(self) -> list[str]:
+        k = self._index()
+        if self._request is None or self._chosen is None or k is None or k == self._chosen:
+            return []
+        return [f"grasp index {self._chosen} → {k}"]
+
+    def edited_decision(self) -> Decision | None:
+        return self._picked()
+
+    def edited_label(self) -> str:
+        return f"Use grasp {self._index()}"
+
+    def new_step(self, step: int) -> None:
+        self.info.content = "_No grasp choice yet._"
+        self.legend.visible = False
+        self._filters = None
+        self._chosen = None
+
+    def on_event(self, event: Any) -> None:
         if event.kind == "grasps_proposed":
             choice = event.data.get("grasp_choice")
             self._drawn = self._view.show_candidates(choice)
@@ -92,7 +126,9 @@ class GraspPanel(KindPanel):
             self.legend.content = filters_markdown(payload.get("filters"))
             self.legend.visible = True
         chosen = payload.get("chosen_index")
+        self._chosen = None  # the fill below calls the watcher
         self.index.value = int(chosen) if chosen is not None else 0  # type: ignore[misc]  # viser's setter
+        self._chosen = self._index()
 
     def enable(self, request: DecisionRequest) -> None:
         can_pick = bool(request.payload.get("num_candidates"))

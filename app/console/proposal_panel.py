@@ -67,30 +67,66 @@ def beam_tree_markdown(tree: Sequence[dict], limit: int = MAX_TREE_LINES) -> str
 
 
 class ProposalPanel(KindPanel):
-    """Approve the planner's next action, or edit the first proposal and the planning mode."""
+    """Approve the planner's next action, or edit the first proposal and the planning mode.
+
+    Approve sends what the fields show: once the action, an object or the mode differs from the
+    planner's, it sends the edit (``KindPanel``).
+    """
+
+    TITLE = "proposal"
+    CONTENT_EVENTS = frozenset({"beam_tree"})
 
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate,
                  control: ControlGate | None = None):
         super().__init__("review_proposal", submit, gate)
+        self._baseline: dict[str, str] = {}
         gui = server.gui
-        with gui.add_folder("Proposal"):
+        with self.panel_folder(gui, "Proposal"):
             self.list = gui.add_markdown("_No proposal yet._")
             self.action = gui.add_text("Proposal action", "", multiline=True, disabled=True)
             self.track = gui.add_text("Track object", "", disabled=True)
             self.target = gui.add_text("Target object", "", disabled=True,
                                        hint="Leave empty for an action without a target object.")
             self.mode = gui.add_dropdown("Planning mode", MODES, initial_value="greedy", disabled=True)
-            self.approve = self.button(gui.add_button("Approve proposal", color="green", disabled=True),
-                                       lambda: Decision("approve", note="console: approve proposal"))
+            self.approve = self.approve_button(gui, "Approve proposal",
+                                               lambda: Decision("approve", note="console: approve proposal"),
+                                               color="green")
             self.edit = self.button(gui.add_button("Submit proposal edit", disabled=True), self._edited)
             self.tree = gui.add_markdown("", visible=False)
         self._controls += [self.action, self.track, self.target, self.mode]
         if control is not None:
             for handle in (self.action, self.track, self.target, self.mode):
                 control.guard(handle)
+        self.watch(self.action, self.track, self.target, self.mode)
+
+    def has_fields(self) -> bool:
+        return True
+
+    def _values(self) -> dict[str, str]:
+        return {"action": str(self.action.value).strip(), "track": str(self.track.value).strip(),
+                "target": str(self.target.value).strip(), "mode": str(self.mode.value)}
+
+    def edits(self) -> list[str]:
+        if self._request is None or not self._baseline:
+            return []
+        now, was = self._values(), self._baseline
+        names = {"action": "action", "track": "tracked object", "target": "target object"}
+        changes = [f"{names[k]} edited" for k in names if now[k] != was[k]]
+        if now["mode"] != was["mode"]:
+            changes.append(f"mode {was['mode']} → {now['mode']}")
+        return changes
+
+    def edited_decision(self) -> Decision | None:
+        return self._edited()
+
+    def new_step(self, step: int) -> None:
+        self.list.content = "_No proposal yet._"
+        self.tree.visible = False
+        self._baseline = {}
 
     def fill(self, request: DecisionRequest) -> None:
         payload = request.payload
+        self._baseline = {}  # the fills below call the watchers
         proposals = list(payload.get("proposals") or [])
         mode = str(payload.get("mode", "greedy"))
         self.list.content = proposals_markdown(proposals, mode, payload.get("notes") or ())
@@ -100,13 +136,12 @@ class ProposalPanel(KindPanel):
         self.target.value = str(first.get("target_object") or "")  # type: ignore[misc]  # viser's setter
         if mode in MODES:
             self.mode.value = mode  # type: ignore[misc]  # viser's setter
+        self._baseline = self._values()
 
-    def show_event(self, event: Any) -> None:
+    def on_event(self, event: Any) -> None:
         if event.kind == "beam_tree":
             self.tree.content = "**Strategic search tree**\n\n" + beam_tree_markdown(list(event.data.get("tree") or []))
             self.tree.visible = True
-        elif event.kind == "observation":
-            self.tree.visible = False
 
     def _edited(self) -> Decision | None:
         request = self._request

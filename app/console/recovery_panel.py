@@ -1,5 +1,7 @@
 """The recovery panel (``review_recovery``): the red-star contact, mode, finger and prompt P, editable.
 
+The contact is shown zoomed, in the full view and as a red sphere in 3D (``contact_view``).
+
 Clicking the scene in 3D while a recovery is pending moves the star: the click's ray
 is matched to the nearest point of the step's observation cloud, and that point is
 projected with the camera intrinsics to the contact pixel.
@@ -13,9 +15,11 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.console.contact_view import CROP_ZOOM, contact_crop, contact_overview, contact_point_world
 from app.console.control import ControlGate, Gate
 from app.console.panel_base import PLACEHOLDER, KindPanel
-from novaplan_core.planning.annotate import draw_contact_star
+from novaplan_core.errors import ConfigError
+from novaplan_core.planning.annotate import STAR_RED
 from novaplan_core.supervisor import Decision, DecisionRequest
 from novaplan_core.types import Observation
 
@@ -25,6 +29,10 @@ CLOUD_STRIDE = 2
 """Pixel stride of the cloud a click is matched against."""
 MODES = ("grasp", "non_prehensile")
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+MARKER_NAME = "/recovery/contact"
+"""Scene node of the contact's red sphere in the 3D view."""
+MARKER_RADIUS_M = 0.007
+"""Radius of that sphere, metres."""
 
 
 def pixel_from_ray(obs: Observation, ray_origin: np.ndarray, ray_direction: np.ndarray,
@@ -66,7 +74,14 @@ def pixel_from_ray(obs: Observation, ray_origin: np.ndarray, ray_direction: np.n
 
 
 class RecoveryPanel(KindPanel):
-    """Approve the planned recovery, or edit its mode, contact pixel, finger and prompt P."""
+    """Approve the planned recovery, or edit its mode, contact pixel, finger and prompt P.
+
+    The star is shown twice: a crop around the contact enlarged ``CROP_ZOOM`` times (the star
+    at the model's scale), then the full view with a star sized for the panel; a red sphere
+    marks the contact in the 3D view. Approve sends what the fields show (``KindPanel``).
+    """
+
+    TITLE = "recovery"
 
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate,
                  control: ControlGate | None = None):
@@ -74,43 +89,91 @@ class RecoveryPanel(KindPanel):
         self._server = server
         self._obs: Observation | None = None
         self._clicking = False
+        self._baseline: dict[str, Any] = {}
+        self._marker: Any = None
         gui = server.gui
-        with gui.add_folder("Recovery"):
+        with self.panel_folder(gui, "Recovery"):
             self.info = gui.add_markdown("_No recovery pending._")
-            self.image = gui.add_image(PLACEHOLDER, label="Contact (red star)", format="jpeg", jpeg_quality=90,
-                                       visible=False)
-            self.mode = gui.add_dropdown("Recovery mode", MODES, initial_value="non_prehensile", disabled=True)
+            self.crop = gui.add_image(PLACEHOLDER, label=f"Contact, zoomed x{CROP_ZOOM}", format="jpeg",
+                                      jpeg_quality=90, visible=False)
             self.u = gui.add_number("Contact u", 0.0, min=0.0, step=1.0, disabled=True,
                                     hint="Pixel column of the star; or click the object in the 3D view.")
             self.v = gui.add_number("Contact v", 0.0, min=0.0, step=1.0, disabled=True,
                                     hint="Pixel row of the star; or click the object in the 3D view.")
+            self.mode = gui.add_dropdown("Recovery mode", MODES, initial_value="non_prehensile", disabled=True)
             self.finger = gui.add_dropdown("Contact finger", FINGERS, initial_value="index", disabled=True)
             self.prompt = gui.add_text("Prompt P", "", multiline=True, disabled=True)
-            self.approve = self.button(gui.add_button("Approve recovery", color="green", disabled=True),
-                                       lambda: Decision("approve", note="console: approve recovery"))
+            self.approve = self.approve_button(gui, "Approve recovery",
+                                               lambda: Decision("approve", note="console: approve recovery"),
+                                               color="green")
             self.edit = self.button(gui.add_button("Submit recovery edit", disabled=True), self._edited)
+            self.image = gui.add_image(PLACEHOLDER, label="Full view (white box: the zoomed part)", format="jpeg",
+                                       jpeg_quality=90, visible=False)
+        for field in (self.u, self.v):  # the field shows what is sent: a click's tenth of a pixel too
+            field.precision = 1
         self._controls += [self.mode, self.u, self.v, self.finger, self.prompt]
         if control is not None:
             for handle in (self.mode, self.u, self.v, self.finger, self.prompt):
                 control.guard(handle)
         self.u.on_update(lambda _: self._redraw_star())
         self.v.on_update(lambda _: self._redraw_star())
+        self.watch(self.mode, self.u, self.v, self.finger, self.prompt)
 
-    def show_event(self, event: Any) -> None:
+    def has_fields(self) -> bool:
+        return True
+
+    def _values(self) -> dict[str, Any]:
+        return {"mode": str(self.mode.value), "u": float(self.u.value), "v": float(self.v.value),
+                "finger": str(self.finger.value), "prompt": str(self.prompt.value)}
+
+    def edits(self) -> list[str]:
+        if self._request is None or not self._baseline:
+            return []
+        now, was = self._values(), self._baseline
+        changes = []
+        if now["mode"] != was["mode"]:
+            changes.append(f"mode {was['mode']} → {now['mode']}")
+        if now["mode"] == "non_prehensile":
+            if (now["u"], now["v"]) != (was["u"], was["v"]):
+                changes.append(f"contact u/v {was['u']:g}/{was['v']:g} → {now['u']:g}/{now['v']:g}")
+            if now["finger"] != was["finger"]:
+                changes.append(f"finger {was['finger']} → {now['finger']}")
+            if now["prompt"].strip() != was["prompt"].strip():
+                changes.append("prompt P edited")
+        return changes
+
+    def edited_decision(self) -> Decision | None:
+        return self._edited()
+
+    def edited_label(self) -> str:
+        return "Approve edited recovery"
+
+    def new_step(self, step: int) -> None:
+        self.info.content = "_No recovery pending._"
+        self.crop.visible = False
+        self.image.visible = False
+        self._baseline = {}
+        self._remove_marker()
+
+    def on_event(self, event: Any) -> None:
         data = event.data
         if event.kind == "observation" and data.get("obs") is not None:
             self._obs = data["obs"]
         elif event.kind in ("recovery_proposed", "recovery_mode"):
             plan = data.get("plan")
+            if plan is not None:
+                self.info.content = (f"**{plan.mode}** — {plan.why_this_mode}  \n"
+                                     f"{plan.discrepancy_summary}  \n_action:_ {plan.action}")
+                if plan.contact_px is not None:
+                    self._show_contact((float(plan.contact_px[0]), float(plan.contact_px[1])))
+                    return
             annotated = data.get("annotated")
             if annotated is None and self._obs is not None:
                 annotated = self._obs.rgb
             if annotated is not None:
                 self.image.image = np.ascontiguousarray(annotated)
                 self.image.visible = True
-            if plan is not None:
-                self.info.content = (f"**{plan.mode}** — {plan.why_this_mode}  \n"
-                                     f"{plan.discrepancy_summary}  \n_action:_ {plan.action}")
+                self.crop.visible = False
 
     def fill(self, request: DecisionRequest) -> None:
         p = request.payload
@@ -118,6 +181,7 @@ class RecoveryPanel(KindPanel):
         self.info.content = (f"**Attempt {p.get('attempt')}: {p.get('mode')}** — {p.get('why', '')}  \n"
                              f"{p.get('summary', '')}  \n_action:_ {p.get('action', '')}")
         self.u.max, self.v.max = float(w - 1), float(h - 1)
+        self._baseline = {}  # the fills below call the watchers: no "edited" line for the planner's own values
         if p.get("mode") in MODES:
             self.mode.value = p["mode"]  # type: ignore[misc]  # viser's setter
         fingers = tuple(p.get("fingers") or FINGERS)
@@ -128,6 +192,9 @@ class RecoveryPanel(KindPanel):
         if contact is not None:
             self.u.value, self.v.value = float(contact[0]), float(contact[1])  # type: ignore[misc]  # viser's setter
         self.prompt.value = str(p.get("prompt") or "")  # type: ignore[misc]  # viser's setter
+        self._baseline = self._values()
+        if contact is not None:
+            self._redraw_star()
 
     def enable(self, request: DecisionRequest) -> None:
         super().enable(request)
@@ -154,11 +221,32 @@ class RecoveryPanel(KindPanel):
     def _redraw_star(self) -> None:
         if self._obs is None or self.request is None:
             return
+        self._show_contact((float(self.u.value), float(self.v.value)))
+
+    def _show_contact(self, uv: tuple[float, float]) -> None:
+        """Draw the star at ``uv`` on the crop and the full view, and mark it in 3D."""
+        if self._obs is None:
+            return
+        rgb = np.asarray(self._obs.rgb)
         try:
-            self.image.image = draw_contact_star(np.asarray(self._obs.rgb), (float(self.u.value), float(self.v.value)))
-            self.image.visible = True
-        except Exception:  # a pixel outside the image: the submit names the problem
-            pass
+            crop, full = contact_crop(rgb, uv), contact_overview(rgb, uv)
+        except ConfigError:  # a pixel outside the image: the submit names the problem
+            return
+        self.crop.image, self.image.image = crop, full
+        self.crop.visible = self.image.visible = True
+        point = contact_point_world(self._obs, uv)
+        if point is None:
+            self._remove_marker()
+        elif self._marker is None:
+            self._marker = self._server.scene.add_icosphere(MARKER_NAME, radius=MARKER_RADIUS_M, color=STAR_RED,
+                                                            position=point, cast_shadow=False)
+        else:
+            self._marker.position = point
+
+    def _remove_marker(self) -> None:
+        if self._marker is not None:
+            self._marker.remove()
+            self._marker = None
 
     def _edited(self) -> Decision | None:
         mode = str(self.mode.value)

@@ -74,6 +74,13 @@ class RolloutPanel:
                 visible=False,
             )
 
+    def new_step(self, step: int) -> None:
+        """Forget the last step's rollouts: say that none are there yet for ``step``."""
+        self._flows = {}
+        self._proposal.content = f"_No rollouts for step {step} yet._"
+        self._scores.content = "_No candidates scored yet._"
+        self.grid.visible = self.flow.visible = self._flow_caption.visible = False
+
     def show_scored(
         self,
         grid_image: np.ndarray,

@@ -57,21 +57,29 @@ def verdict_markdown(payload: dict) -> str:
 class VerificationPanel(KindPanel):
     """Confirm the critic's verdict or mark the step as a success or a failure."""
 
+    TITLE = "verification"
+    CONTENT_EVENTS = frozenset({"verification"})
+
     def __init__(self, server: viser.ViserServer, *, submit: Callable[[Decision], None], gate: Gate):
         super().__init__("confirm_verification", submit, gate)
         gui = server.gui
-        with gui.add_folder("Verification"):
+        with self.panel_folder(gui, "Verification"):
             self.images = gui.add_image(PLACEHOLDER, label="Start | current | target", format="jpeg",
                                         jpeg_quality=85, visible=False)
             self.verdict = gui.add_markdown("_No verification yet._")
-            self.confirm = self.button(gui.add_button("Confirm verdict", color="green", disabled=True),
-                                       lambda: Decision("confirm", note="console: verdict confirmed"))
+            self.confirm = self.approve_button(gui, "Confirm verdict",
+                                               lambda: Decision("confirm", note="console: verdict confirmed"),
+                                               color="green")
             self.success = self.button(gui.add_button("Mark success", disabled=True),
                                        lambda: Decision("override_success", note="console: operator says success"))
             self.failure = self.button(gui.add_button("Mark failure", color="orange", disabled=True),
                                        lambda: Decision("override_failure", note="console: operator says failure"))
 
-    def show_event(self, event: Any) -> None:
+    def new_step(self, step: int) -> None:
+        self.images.visible = False
+        self.verdict.content = "_No verification yet._"
+
+    def on_event(self, event: Any) -> None:
         if event.kind == "verification":
             data = event.data
             self.images.image = side_by_side([data.get("start"), data.get("current"), data.get("target")],
