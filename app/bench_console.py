@@ -516,7 +516,7 @@ def _bench_server() -> Iterator:
 
 def run_console_benchmark(cfg: ConsoleBenchConfig | None = None, progress: Callable[[str], None] | None = None) -> dict:
     """Run the four console measurements with their references; returns the JSON-ready result."""
-    from novaplan_core.tasks import make_task, make_world
+    from novaplan_core.sim.tasks import make_task, make_world
 
     cfg = cfg or ConsoleBenchConfig()
     say = progress or (lambda _m: None)

@@ -104,9 +104,9 @@ def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> d
 def cmd_run(args: argparse.Namespace) -> int:
     from app.progress import RolloutProgressBar
     from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.sim.tasks import make_task, world_for
     from novaplan_core.sim.world import SimWorld
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import make_task, world_for
 
     cfg = _config(args)
     if args.episodes < 1:

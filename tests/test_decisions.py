@@ -16,9 +16,9 @@ from novaplan_core.planning.postprocess import RecoveryPlan
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.sim.injection import parse_injections
 from novaplan_core.sim.star_reader import find_star, pixel_surface_point
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest
-from novaplan_core.tasks import make_task
 from novaplan_core.types import Proposal
 
 

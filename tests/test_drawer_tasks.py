@@ -23,8 +23,8 @@ from novaplan_core.planning.drawer_plan import search_target
 from novaplan_core.planning.grasp_choice import scene_points_without
 from novaplan_core.planning.planner import OfflinePlanner, StepTarget
 from novaplan_core.sim.props import DrawerUnit
-from novaplan_core.tasks import make_task, make_world
-from novaplan_core.tasks.hidden_object_search import HiddenObjectSearch
+from novaplan_core.sim.tasks import make_task, make_world
+from novaplan_core.sim.tasks.hidden_object_search import HiddenObjectSearch
 from novaplan_core.types import Proposal
 
 CFG = NovaPlanConfig()

@@ -12,10 +12,10 @@ from novaplan_core.planning.planner import OfflinePlanner
 from novaplan_core.planning.postprocess import postprocess_proposals
 from novaplan_core.sim.action_text import parse_action
 from novaplan_core.sim.props import PART_HEIGHT, FmbBase, FmbPart, part_bottom
-from novaplan_core.tasks import make_world
-from novaplan_core.tasks.fmb_assembly import ARCH, BAR, BASE, FmbAssembly, U
-from novaplan_core.tasks.layouts import pose
-from novaplan_core.tasks.predicates import part_seated
+from novaplan_core.sim.tasks import make_world
+from novaplan_core.sim.tasks.fmb_assembly import ARCH, BAR, BASE, FmbAssembly, U
+from novaplan_core.sim.tasks.layouts import pose
+from novaplan_core.sim.tasks.predicates import part_seated
 
 TURNS = {"u": 1, "bar": 2, "arch": 2, "block": 4}
 

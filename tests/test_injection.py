@@ -11,9 +11,9 @@ from novaplan_core.errors import ConfigError
 from novaplan_core.planning.loop import EpisodeRunner
 from novaplan_core.sim.injection import Injection, Injector, parse_injections
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
-from novaplan_core.tasks import make_task
 
 
 def test_parse_injections_names_the_bad_spec():
@@ -94,10 +94,10 @@ def test_a_jammed_kit_part_stays_caught_at_its_socket_instead_of_being_thrown():
     """A seated U set tilted overlaps its socket's walls; it is raised clear first, so it comes to rest
     on the board's rim next to the socket (not seated, within 5 cm), not flung across the table."""
     from novaplan_core.sim.props import FmbBase, part_bottom
-    from novaplan_core.tasks import make_world
-    from novaplan_core.tasks.fmb_assembly import BASE, FmbAssembly, U
-    from novaplan_core.tasks.layouts import pose
-    from novaplan_core.tasks.predicates import part_seated
+    from novaplan_core.sim.tasks import make_world
+    from novaplan_core.sim.tasks.fmb_assembly import BASE, FmbAssembly, U
+    from novaplan_core.sim.tasks.layouts import pose
+    from novaplan_core.sim.tasks.predicates import part_seated
 
     task = FmbAssembly(0)
     world = make_world(task, 0)

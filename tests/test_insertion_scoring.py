@@ -9,8 +9,8 @@ from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.planning.planner import OfflinePlanner
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.sim.flaws import FlawRates
+from novaplan_core.sim.tasks import make_task, make_world
 from novaplan_core.sim.video_model import SimVideoModel, asks_alignment, requested_turn_deg
-from novaplan_core.tasks import make_task, make_world
 
 
 def test_alignment_wording_asks_no_set_angle():

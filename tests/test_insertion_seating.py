@@ -24,7 +24,7 @@ from novaplan_core.planning.seating import (
 )
 from novaplan_core.sim.imagined_motion import mat_of, yaw_of
 from novaplan_core.sim.scene import BLOCK_SIZE
-from novaplan_core.tasks import make_task, make_world
+from novaplan_core.sim.tasks import make_task, make_world
 from novaplan_core.types import Proposal
 
 HALF = BLOCK_SIZE / 2

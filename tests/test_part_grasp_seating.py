@@ -12,8 +12,8 @@ from novaplan_core.perception.fmb import PerceivedPart, perceive_part
 from novaplan_core.planning.assembly_plan import AssemblyPlan
 from novaplan_core.planning.part_seating import SEAT_CLEARANCE_M, PartPlace, part_origin, seat_part
 from novaplan_core.sim.props import PART_BOXES, FmbBase, FmbPart, part_bottom
-from novaplan_core.tasks import make_world
-from novaplan_core.tasks.fmb_assembly import FmbAssembly
+from novaplan_core.sim.tasks import make_world
+from novaplan_core.sim.tasks.fmb_assembly import FmbAssembly
 from novaplan_core.types import Proposal
 
 CFG = GraspConfig()
@@ -176,7 +176,7 @@ def test_a_u_seen_as_a_strip_of_top_is_carried_as_imagined_not_seated():
     from novaplan_core.planning.loop_grounding import _part_seat
     from novaplan_core.sim.imagined_motion import quat_of as _quat_of
     from novaplan_core.sim.imagined_motion import rot
-    from novaplan_core.tasks.fmb_assembly import U
+    from novaplan_core.sim.tasks.fmb_assembly import U
 
     task = FmbAssembly(0)
     world = make_world(task, 0)

@@ -9,10 +9,10 @@ import pytest
 
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.planning.loop import EpisodeRunner
+from novaplan_core.sim.tasks import make_task
+from novaplan_core.sim.tasks.block_stacking import is_on
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
-from novaplan_core.tasks import make_task
-from novaplan_core.tasks.block_stacking import is_on
 
 
 @pytest.mark.slow

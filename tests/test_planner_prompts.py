@@ -36,9 +36,9 @@ from novaplan_core.planning.postprocess import (
     postprocess_verification,
 )
 from novaplan_core.sim.scene import BLOCK_SIZE, CameraIntrinsics
+from novaplan_core.sim.tasks.block_stacking import BlockStacking
 from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.block_stacking import BlockStacking
 from novaplan_core.types import Observation, Proposal
 from tests.helpers import stacking_proposal
 
@@ -186,16 +186,40 @@ def test_partial_replies_name_the_missing_field(name, data):
     assert f"{_json_path(path)}: required key is missing" in str(err.value), str(err.value)
 
 
+def _schema_at(schema: dict, path: tuple) -> dict:
+    """The part of ``schema`` that governs the value at ``path`` ({} where the schema says nothing)."""
+    for key in path:
+        if isinstance(key, int):
+            schema = schema.get("items", {})
+        else:
+            schema = schema.get("properties", {}).get(key, {})
+    return schema
+
+
+def _conforms(value: Any, schema: dict) -> bool:
+    try:
+        schemas.validate_against(value, schema)
+    except BackendPayloadError:
+        return False
+    return True
+
+
 @PROPERTY
 @given(name=st.sampled_from(sorted(EXAMPLES)), data=st.data(), value=JSON_VALUES)
 def test_malformed_fields_raise_typed_errors_only(name, data, value):
     reply = copy.deepcopy(EXAMPLES[name])
     path = data.draw(st.sampled_from(_leaf_paths(reply)))
     reply = _set(reply, path, value)
-    try:
+    if not _conforms(value, _schema_at(schemas.SCHEMAS[name], path)):
+        # a value the schema forbids at that place is refused, and the refusal names the place
+        with pytest.raises(BackendPayloadError) as err:
+            _postprocess(name, reply)
+        assert f"{_json_path(path)}" in str(err.value), (path, value, str(err.value))
+        return
+    try:  # a value the schema allows: a result, or a typed refusal that says what is wrong
         _postprocess(name, reply)
-    except NovaPlanError:
-        pass
+    except NovaPlanError as exc:
+        assert str(exc).strip(), (path, value)
 
 
 @PROPERTY
@@ -203,14 +227,28 @@ def test_malformed_fields_raise_typed_errors_only(name, data, value):
 def test_arbitrary_text_gives_an_object_or_a_payload_error(text):
     try:
         obj = extract_json(text)
-    except BackendPayloadError:
+    except BackendPayloadError as exc:
+        assert str(exc).strip()
         return
     assert isinstance(obj, dict)
+    assert "{" in text and "}" in text  # an object can only come from braces in the text
     for name in EXAMPLES:
-        try:
+        if _conforms(obj, schemas.SCHEMAS[name]):
+            continue  # (practically never: random text is not a whole reply)
+        with pytest.raises(BackendPayloadError, match="does not match schema"):
             _postprocess(name, obj)
-        except NovaPlanError:
-            pass
+
+
+@pytest.mark.parametrize(("name", "path", "value"), [
+    ("rollout_ranking", ("rankings", 0, "score"), "high"),
+    ("state_verification", ("success",), "yes"),
+    ("action_proposals", ("proposals", 1, "action"), 7),
+    ("recovery", ("recovery_mode",), "teleport"),
+])
+def test_a_forbidden_value_is_refused_naming_its_place(name, path, value):
+    reply = _set(copy.deepcopy(EXAMPLES[name]), path, value)
+    with pytest.raises(BackendPayloadError, match=re.escape(_json_path(path))):
+        _postprocess(name, reply)
 
 
 def test_extraction_errors_say_what_was_wrong():

@@ -45,9 +45,9 @@ from novaplan_core.recording_artifacts import (
     write_grounding,
     write_observation,
 )
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
-from novaplan_core.tasks import make_task
 
 STEPS = 2
 EXPECTED = (

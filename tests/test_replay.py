@@ -12,9 +12,9 @@ from app.console.replay import ReplayPanel, RunReplay, list_runs
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.planning.loop import EpisodeRunner
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
-from novaplan_core.tasks import make_task
 from tests.helpers import CHROMIUM, CHROMIUM_ARGS, UI_CEILING_MS, UI_CEILING_S, wait_for
 
 PAGE_LOAD_TIMEOUT_MS = UI_CEILING_MS

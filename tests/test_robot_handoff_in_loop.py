@@ -14,9 +14,9 @@ from novaplan_core.errors import CalibrationError, ConfigError
 from novaplan_core.perception.hand_frames import hand_track_from_frames
 from novaplan_core.planning.loop import EpisodeRunner
 from novaplan_core.sim.scene import camera_pose
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
-from novaplan_core.tasks import make_task
 from tests.fakes.robot_controller_fake import FakeRobotController
 
 

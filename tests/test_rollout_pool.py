@@ -479,8 +479,8 @@ def test_loop_generates_concurrently_and_reports_progress_per_rollout(tmp_path: 
     import dataclasses
 
     from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.sim.tasks import make_task
     from novaplan_core.sim.world import SimWorld
-    from novaplan_core.tasks import make_task
 
     barrier = threading.Barrier(2, timeout=WAIT_S)
     fake = StillImaginer(lambda i: barrier.wait(), workers=1)  # the config's 2 beats the imaginer's 1

@@ -30,9 +30,9 @@ from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.sim.flaws import FlawRates
 from novaplan_core.sim.hand import SKIN_RGBA
 from novaplan_core.sim.scene import BLOCK_COLORS
+from novaplan_core.sim.tasks.block_stacking import BlockStacking
 from novaplan_core.sim.video_model import SimVideoModel, requested_turn_deg
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.block_stacking import BlockStacking
 from novaplan_core.types import Proposal
 
 RESOLUTION = (320, 240)

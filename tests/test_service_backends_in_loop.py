@@ -11,9 +11,9 @@ from novaplan_core.backends.novaplan_services import NovaPlanObjectFlowClient, N
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.planning.imagination import ServiceImaginer, video_prompt
 from novaplan_core.planning.loop import EpisodeRunner
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest
-from novaplan_core.tasks import make_task
 from tests.fakes.novaplan_flow_hand import make_object_flow_app
 from tests.fakes.novaplan_services import make_video_app, serve
 

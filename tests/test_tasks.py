@@ -15,13 +15,12 @@ from novaplan_core.errors import ConfigError
 from novaplan_core.sim.imagined_motion import quat_of, rot
 from novaplan_core.sim.props import PART_HEIGHT, Container, DrawerUnit, FmbBase, PlantPot, SlotBase, WateringCan
 from novaplan_core.sim.scene import BLOCK_SIZE, IMAGE_HEIGHT, IMAGE_WIDTH, camera_pose, default_intrinsics
-from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks import TASKS, make_task, make_world, world_for
-from novaplan_core.tasks.block_insertion import BlockInsertion
-from novaplan_core.tasks.color_sorting import ColorSorting
-from novaplan_core.tasks.fmb_assembly import ARCH, BAR, BASE, FmbAssembly, U
-from novaplan_core.tasks.hidden_object_search import BLOCK, CUP, HiddenObjectSearch
-from novaplan_core.tasks.layouts import (
+from novaplan_core.sim.tasks import TASKS, make_task, make_world, world_for
+from novaplan_core.sim.tasks.block_insertion import BlockInsertion
+from novaplan_core.sim.tasks.color_sorting import ColorSorting
+from novaplan_core.sim.tasks.fmb_assembly import ARCH, BAR, BASE, FmbAssembly, U
+from novaplan_core.sim.tasks.hidden_object_search import BLOCK, CUP, HiddenObjectSearch
+from novaplan_core.sim.tasks.layouts import (
     FIXED_GAP_M,
     MOVABLE_GAP_M,
     TABLE_BOUNDS,
@@ -32,8 +31,8 @@ from novaplan_core.tasks.layouts import (
     place,
     separation,
 )
-from novaplan_core.tasks.open_drawer import OpenDrawer
-from novaplan_core.tasks.predicates import (
+from novaplan_core.sim.tasks.open_drawer import OpenDrawer
+from novaplan_core.sim.tasks.predicates import (
     DRAWER_OPEN_FRACTION,
     bar_across_u,
     block_in_container,
@@ -43,7 +42,8 @@ from novaplan_core.tasks.predicates import (
     part_seated,
     u_arms_top_local,
 )
-from novaplan_core.tasks.water_plant import CAN, POT, WaterPlant
+from novaplan_core.sim.tasks.water_plant import CAN, POT, WaterPlant
+from novaplan_core.sim.world import SimWorld
 
 HALF = BLOCK_SIZE / 2
 PROP_TASKS = [n for n in TASKS if n != "block_stacking"]

@@ -8,9 +8,9 @@ from novaplan_core.backends.openai_vlm import OpenAICompatibleVLM
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.planning.loop import EpisodeRunner
 from novaplan_core.planning.planner import VLMPlanner
+from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision
-from novaplan_core.tasks import make_task
 from tests.fakes.openai_fake import running
 
 STRUCTURE = {

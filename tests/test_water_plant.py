@@ -26,9 +26,9 @@ from novaplan_core.robot.trajectory import plan_joint_trajectory
 from novaplan_core.sim.hand_estimator import SimHandEstimator
 from novaplan_core.sim.imagined_motion import mat_of, tilt_deg
 from novaplan_core.sim.props import WateringCan
+from novaplan_core.sim.tasks import make_task, world_for
+from novaplan_core.sim.tasks.water_plant import CAN
 from novaplan_core.sim.video_model import SimVideoModel
-from novaplan_core.tasks import make_task, world_for
-from novaplan_core.tasks.water_plant import CAN
 from novaplan_core.types import Proposal
 
 SEEDS = (1000, 1001, 1003)

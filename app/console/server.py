@@ -42,9 +42,9 @@ from app.console.verification_panel import VerificationPanel
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.injection import Injection
+from novaplan_core.sim.tasks import make_task, make_world
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, OperatorSession
-from novaplan_core.tasks import make_task, make_world
 
 if TYPE_CHECKING:
     from novaplan_core.planning.loop import EpisodeEvent, EpisodeResult, EpisodeRunner
@@ -62,7 +62,7 @@ class ConsoleApp:
         host: Interface the viser server binds to.
         port: Port of the viser server (viser takes the next free one if it is busy;
             see ``port`` after ``start``).
-        task_name: Task for ``novaplan_core.tasks.make_task``.
+        task_name: Task for ``novaplan_core.sim.tasks.make_task``.
         seed: Seed of the world layout, the task and the episode.
         cfg: Pipeline configuration; the paper's defaults when None.
         runs_root: Directory the episode's run directory is created in.
@@ -264,7 +264,7 @@ class ConsoleApp:
                 raise RuntimeError("this console already ran its episode; start a new console for another")
             # Deferred: the loop pulls in the whole pipeline, which the UI modules do not need.
             from novaplan_core.planning.loop import EpisodeRunner
-            from novaplan_core.tasks import make_task
+            from novaplan_core.sim.tasks import make_task
 
             task = make_task(self._task_name, self._seed)
             self._runner = EpisodeRunner(

@@ -80,8 +80,8 @@ def run_tasks_benchmark(
 ) -> dict:
     """Run every task (or ``tasks``) ``trials`` times; returns the benchmark JSON object."""
     from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.sim.tasks import TASKS, make_task, world_for
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import TASKS, make_task, world_for
 
     if trials < 1:
         raise ConfigError(f"--trials={trials} must be >= 1")

@@ -22,9 +22,9 @@ from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.planning.rule_planner import action_text
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.sim.flaws import FlawRates
+from novaplan_core.sim.tasks.block_stacking import BlockStacking
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.block_stacking import BlockStacking
 from novaplan_core.types import Proposal
 
 TARGETS = {"rollouts_8x41_320x240_s": 5.0, "rollouts_8x41_640x480_s": 12.0}

@@ -55,10 +55,10 @@ from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import JointTrajectory
 from novaplan_core.sim.hand_estimator import SimHandEstimator
 from novaplan_core.sim.injection import Injection, Injector
+from novaplan_core.sim.tasks.base import Task
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
-from novaplan_core.tasks.base import Task
 from novaplan_core.types import Observation, Proposal
 
 

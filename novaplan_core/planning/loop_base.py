@@ -24,9 +24,9 @@ from novaplan_core.planning.imagination import Imaginer
 from novaplan_core.planning.planner import Planner
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.sim.hand_estimator import SimHandEstimator
+from novaplan_core.sim.tasks.base import Task
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
-from novaplan_core.tasks.base import Task
 
 Listener = Callable[["EpisodeEvent"], None]
 VIEWER_TICK_S = 1.0 / 60.0

@@ -11,15 +11,15 @@ from collections.abc import Callable
 
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.scene import BLOCK_COLORS
+from novaplan_core.sim.tasks.base import SceneTask, Task, WatchingTask
+from novaplan_core.sim.tasks.block_insertion import BlockInsertion
+from novaplan_core.sim.tasks.block_stacking import BlockStacking
+from novaplan_core.sim.tasks.color_sorting import ColorSorting
+from novaplan_core.sim.tasks.fmb_assembly import FmbAssembly
+from novaplan_core.sim.tasks.hidden_object_search import HiddenObjectSearch
+from novaplan_core.sim.tasks.open_drawer import OpenDrawer
+from novaplan_core.sim.tasks.water_plant import WaterPlant
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.base import SceneTask, Task, WatchingTask
-from novaplan_core.tasks.block_insertion import BlockInsertion
-from novaplan_core.tasks.block_stacking import BlockStacking
-from novaplan_core.tasks.color_sorting import ColorSorting
-from novaplan_core.tasks.fmb_assembly import FmbAssembly
-from novaplan_core.tasks.hidden_object_search import HiddenObjectSearch
-from novaplan_core.tasks.open_drawer import OpenDrawer
-from novaplan_core.tasks.water_plant import WaterPlant
 
 TASKS: dict[str, Callable[[int], Task]] = {
     "block_stacking": BlockStacking,

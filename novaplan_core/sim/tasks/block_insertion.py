@@ -6,10 +6,10 @@ from dataclasses import replace
 
 from novaplan_core.sim.props import SlotBase
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import block_in_slot
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import block_in_slot
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 BLOCK = "block_red"
 """The block to insert. The slot base is blue (inside the blue block mask), so the block is red."""

@@ -6,10 +6,10 @@ from dataclasses import replace
 
 from novaplan_core.sim.props import Container
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import block_in_container
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import block_in_container
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 ORDER = ("red", "blue", "yellow")
 """The order the blocks are sorted in (the goal says so); the tight yellow cup comes last."""

@@ -18,10 +18,10 @@ from dataclasses import replace
 
 from novaplan_core.sim.props import FmbBase, FmbPart, part_bottom
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import bar_across_u, part_seated
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import bar_across_u, part_seated
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 BASE = "fmb_base_red"
 """The board (red: inside the red block mask, so no red block)."""

@@ -20,10 +20,10 @@ import numpy as np
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.props import Container, DrawerUnit
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import block_in_container, drawer_open
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import block_in_container, drawer_open
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 SEARCH_ORDER = ("black", "green")
 """Drawer handle colours in the order the goal says to search them. The green handle is inside the

@@ -6,10 +6,10 @@ from dataclasses import replace
 
 from novaplan_core.sim.props import DrawerUnit
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import DRAWER_OPEN_FRACTION, drawer_open
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import DRAWER_OPEN_FRACTION, drawer_open
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 DRAWER = "drawer_green"
 """The drawer to open."""

@@ -17,10 +17,10 @@ import numpy as np
 from novaplan_core.sim.imagined_motion import mat_of, tilt_deg
 from novaplan_core.sim.props import PlantPot, WateringCan
 from novaplan_core.sim.scene import BLOCK_SIZE
+from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
+from novaplan_core.sim.tasks.predicates import POT_WALL_M, can_pouring, prop_spec, spout_tip, upright_on_table
+from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
-from novaplan_core.tasks.layouts import TABLE_BOUNDS, Item, footprint_local, place, pose
-from novaplan_core.tasks.predicates import POT_WALL_M, can_pouring, prop_spec, spout_tip, upright_on_table
-from novaplan_core.tasks.scene_task import PropTask, task_rng
 
 CAN = "can_cyan"
 """The watering can."""
