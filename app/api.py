@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import secrets
 import threading
 import time
@@ -28,15 +29,17 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, get_args
 
 import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Security, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, field_validator
 
 import web_assets
 from app.api_runs import (
     ARTIFACT_TYPES,
     ArtifactInfo,
     EpisodeInfo,
+    RecordingCache,
     RunIndex,
     artifact_file,
     episode_info,
@@ -45,7 +48,8 @@ from app.api_runs import (
     read_events,
 )
 from app.api_stream import EVENT_QUEUE_LEN, DecisionView, EventHub, decision_view
-from novaplan_core.errors import ConfigError, NovaPlanError
+from app.guard import MAX_BODY_BYTES, MAX_WS_CLIENTS, GuardMiddleware, RequestGuard
+from novaplan_core.errors import ConfigError, NovaPlanError, PerceptionError
 from novaplan_core.supervisor import DECISION_ACTIONS, Decision, OperatorSession
 
 if TYPE_CHECKING:
@@ -131,7 +135,50 @@ class DecisionBody(BaseModel):
     data: dict[str, Any] = Field(default_factory=dict, description=(
         "The override's details per decision kind: review_proposal edit {proposals: [{action, track_object, "
         "target_object?}], mode?: greedy|strategic}; choose_rollout more {count}; choose_grasp pick "
-        "{grasp_index}; review_recovery edit {mode?, contact_px?: [u, v], prompt?, finger?}."))
+        "{grasp_index}; review_recovery edit {mode?, contact_px?: [u, v], prompt?, finger?}. "
+        "Numbers must be finite (no NaN or Infinity)."))
+
+    @field_validator("data")
+    @classmethod
+    def _finite(cls, value: dict[str, Any]) -> dict[str, Any]:
+        where = _non_finite(value, "data")
+        if where is not None:
+            raise ValueError(f"{where} is not a finite number; NaN and Infinity are refused")
+        return value
+
+
+def _non_finite(value: Any, path: str, depth: int = 0) -> str | None:
+    """The path of the first NaN/Infinity in a JSON value (or of nesting past 32 levels), else None."""
+    if depth > 32:
+        return f"{path} (nested deeper than 32 levels)"
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{path} ({value})"
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if (hit := _non_finite(v, f"{path}.{k}", depth + 1)) is not None:
+                return hit
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            if (hit := _non_finite(v, f"{path}[{i}]", depth + 1)) is not None:
+                return hit
+    return None
+
+
+def _json_safe_input(value: Any, depth: int = 0) -> Any:
+    """A request value echoed in a 422 as strict JSON: non-finite floats as text, long or deep values cut."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if depth > 4:
+        return "..."
+    if isinstance(value, dict):
+        return {str(k)[:100]: _json_safe_input(v, depth + 1) for k, v in list(value.items())[:50]}
+    if isinstance(value, list | tuple):
+        return [_json_safe_input(v, depth + 1) for v in list(value)[:50]]
+    if isinstance(value, str):
+        return value[:500]
+    if value is None or isinstance(value, bool | int | float):
+        return value
+    return str(value)[:500]
 
 
 class DecisionAccepted(BaseModel):
@@ -156,6 +203,8 @@ class ErrorBody(BaseModel):
 _ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorBody}, 401: {"model": ErrorBody}, 403: {"model": ErrorBody},
     404: {"model": ErrorBody}, 409: {"model": ErrorBody},
+    413: {"model": ErrorBody, "description": "The request body is over the size limit."},
+    421: {"model": ErrorBody, "description": "The Host header does not name this console (DNS rebinding)."},
 }
 _bearer = HTTPBearer(auto_error=False, description="The control token printed by `novaplan console`.")
 
@@ -167,7 +216,9 @@ def _whole_number(value: Any) -> Any:
         raise ValueError(f"expected a whole number (digits only), got {value!r}")
     return value
 
-def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len: int = EVENT_QUEUE_LEN) -> FastAPI:
+def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len: int = EVENT_QUEUE_LEN,
+               guard: RequestGuard | None = None, max_body_bytes: int = MAX_BODY_BYTES,
+               max_ws_clients: int = MAX_WS_CLIENTS) -> FastAPI:
     """The HTTP API over ``app``'s operator session and the run directories under ``runs_root``.
 
     Args:
@@ -175,12 +226,19 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
         token: Bearer token that state-changing requests must carry (>= 16 characters, no spaces).
         runs_root: Directory of the run directories (``<runs_root>/<episode_id>/events.jsonl``).
         event_queue_len: Messages buffered per event-stream client before the oldest are dropped.
+        guard: Host/Origin policy of every request and handshake (``app.guard``); None: loopback
+            names only, any port.
+        max_body_bytes: Largest request body read, bytes; larger -> 413.
+        max_ws_clients: Most concurrent event-stream clients; more are refused (HTTP 403 at the handshake).
     """
+    if max_ws_clients < 1:
+        raise ConfigError(f"max_ws_clients={max_ws_clients} must be >= 1")
     if len(token) < MIN_TOKEN_LEN or any(c.isspace() for c in token) or not token.isascii():
         raise ConfigError(f"API token must be >= {MIN_TOKEN_LEN} printable ASCII characters without spaces "
                           f"(got {len(token)} characters); e.g. secrets.token_urlsafe(24)")
     hub = EventHub(event_queue_len)
     index = RunIndex(runs_root)
+    recordings = RecordingCache(export_recording)
     app.event_listeners.append(hub.on_event)
     app.session.listeners.append(hub.on_request)
     expected = token.encode()
@@ -226,6 +284,22 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
             if error is not None:
                 return JSONResponse({"detail": error.detail}, status_code=error.status_code, headers=error.headers)
         return await call_next(request)
+
+    # Outermost (added last): Host/Origin first, then the body cap, then the token check above.
+    api.add_middleware(GuardMiddleware, guard=guard or RequestGuard(), max_body_bytes=max_body_bytes)
+
+    @api.exception_handler(RequestValidationError)
+    async def invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        """FastAPI's 422, with the offending input echoed as strict JSON (a NaN in it made the 422 a 500)."""
+        errors = [{k: (_json_safe_input(v) if k in ("input", "ctx") else v) for k, v in e.items()}
+                  for e in exc.errors()]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    @api.exception_handler(NovaPlanError)
+    async def core_error(_request: Request, exc: NovaPlanError) -> JSONResponse:
+        """A core error that escaped a route: 422 for a bad value (config, unknown object), else 409."""
+        status = 422 if isinstance(exc, ConfigError | PerceptionError) else 409
+        return JSONResponse({"detail": f"{type(exc).__name__}: {exc}"}, status_code=status)
 
     @api.get("/api/info", tags=["console"])
     def info() -> ApiInfo:
@@ -291,7 +365,7 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
                             data=body.data)
         try:
             app.session.submit(decision)
-        except ConfigError as exc:
+        except NovaPlanError as exc:  # ConfigError, or e.g. a PerceptionError for an unknown object name
             if app.session.pending is None:
                 raise HTTPException(409, "no decision is pending") from exc
             allowed = body.action in DECISION_ACTIONS[pending.kind]
@@ -300,7 +374,7 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
             # Shaped like FastAPI's own validation errors, so a client reads one 422 format.
             raise HTTPException(422, [{"loc": ["body", field], "type": "decision_not_allowed",
                                        "msg": f"{exc} (pending: {pending.kind}, step {pending.step})",
-                                       "input": getattr(body, field)}]) from exc
+                                       "input": _json_safe_input(getattr(body, field))}]) from exc
         return DecisionAccepted(kind=pending.kind, step=pending.step, action=decision.action,
                                 rollout_id=decision.rollout_id, note=decision.note)
 
@@ -326,16 +400,33 @@ def create_api(app: ConsoleLike, token: str, runs_root: Path, *, event_queue_len
     @api.get("/api/episodes/{episode_id}/recording.rrd", tags=["artifacts"], response_class=FileResponse,
              responses={**_ERRORS, 501: {"model": ErrorBody, "description": "The rerun exporter is missing."},
                         200: {"content": {"application/octet-stream": {}}}})
-    def get_recording(episode_id: str) -> FileResponse:
-        """The episode as a rerun recording (exported from the event log on demand)."""
-        out = export_recording(index.run_dir(episode_id))
+    def get_recording(episode_id: str, request: Request) -> FileResponse:
+        """The episode as a rerun recording: anyone may fetch one already built for the current event log;
+        building it (once per event-log version, under a per-run lock) needs the token."""
+        run_dir = index.run_dir(episode_id)
+        out = recordings.fresh(run_dir)
+        if out is None:
+            error = auth_error(request.headers.get("authorization"))
+            if error is not None:
+                detail = (f"{error.detail}. The recording of {episode_id} is not built yet (or is older than its "
+                          "event log); a token holder's GET builds it, then anyone may download it")
+                raise HTTPException(error.status_code, detail, headers=error.headers)
+            out = recordings.build(run_dir)
         return FileResponse(out, media_type="application/octet-stream", filename=f"{episode_id}.rrd")
 
     @api.websocket("/api/events")
     async def events_ws(ws: WebSocket) -> None:
         """Live episode events and decision changes as JSON messages (viewing needs no token)."""
-        await ws.accept()
-        sub = hub.subscribe(asyncio.get_running_loop())
+        sub = hub.try_subscribe(asyncio.get_running_loop(), max_ws_clients)
+        if sub is None:  # before accept: the client gets HTTP 403, and the server keeps its memory
+            log.warning("event stream: refusing a client, %d already connected (max_ws_clients)", max_ws_clients)
+            await ws.close(code=1013)
+            return
+        try:
+            await ws.accept()
+        except BaseException:
+            hub.unsubscribe(sub)
+            raise
         receiver = asyncio.ensure_future(ws.receive())
         try:
             pending = app.session.pending

@@ -13,6 +13,7 @@ import os
 import re
 import threading
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal
@@ -135,6 +136,17 @@ def episode_info(run_dir: Path, running: bool) -> EpisodeInfo:
     )
 
 
+def inside(root: Path, run_dir: Path) -> bool:
+    """True if ``run_dir`` and its ``events.jsonl``, links resolved, lie strictly inside ``root`` (resolved)."""
+    try:
+        top = Path(root).resolve(strict=True)
+        d = run_dir.resolve(strict=True)
+        events = (run_dir / "events.jsonl").resolve(strict=True)
+    except (OSError, RuntimeError):  # missing, or a link loop
+        return False
+    return d != top and d.is_relative_to(top) and events.is_relative_to(d)
+
+
 class RunIndex:
     """The episodes under ``runs_root``, re-read only when a run directory's files change."""
 
@@ -144,20 +156,26 @@ class RunIndex:
         self._lock = threading.Lock()
 
     def run_dir(self, episode_id: str) -> Path:
-        """The run directory of ``episode_id``; HTTPException 400 for a malformed ID, 404 for an unknown one."""
+        """The run directory of ``episode_id``; HTTPException 400 for a malformed ID, 404 for an unknown one.
+
+        A run directory (or its ``events.jsonl``) that is a link resolving outside the runs
+        root is refused like an unknown one: nothing is read or written through it.
+        """
         if not EPISODE_ID_RE.match(episode_id) or ".." in episode_id:
             raise HTTPException(400, f"episode id {episode_id!r} is malformed: expected letters, digits, "
                                      "'_', '-' and '.' (as GET /api/episodes lists them)")
         d = self.root / episode_id
         if not (d / "events.jsonl").is_file():
             raise HTTPException(404, f"no episode {episode_id!r} in the runs directory; GET /api/episodes lists them")
+        if not inside(self.root, d):
+            raise HTTPException(404, f"episode {episode_id!r} is a link that leaves the runs directory; refused")
         return d
 
     def list(self, running_id: str | None, limit: int) -> list[EpisodeInfo]:
         if not self.root.is_dir():
             return []
         dirs = [d for d in self.root.iterdir()
-                if EPISODE_ID_RE.match(d.name) and (d / "events.jsonl").is_file()]
+                if EPISODE_ID_RE.match(d.name) and (d / "events.jsonl").is_file() and inside(self.root, d)]
         infos = []
         for d in dirs:
             try:
@@ -238,3 +256,42 @@ def export_recording(run_dir: Path) -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+class RecordingCache:
+    """Rerun recordings built at most once per run and event-log version, one build per run at a time.
+
+    Args:
+        export: ``export(run_dir) -> path`` that (re)builds ``run_dir/recording.rrd``.
+    """
+
+    def __init__(self, export: Callable[[Path], Path] = export_recording):
+        self._export = export
+        self._locks: dict[str, threading.Lock] = {}
+        self._guard = threading.Lock()
+        self.builds = 0
+        """Exports started (concurrent requests for one run share one)."""
+
+    @staticmethod
+    def fresh(run_dir: Path) -> Path | None:
+        """``run_dir/recording.rrd`` if it is there and not older than the event log, else None."""
+        out = run_dir / "recording.rrd"
+        try:
+            if out.is_file() and out.stat().st_mtime_ns >= (run_dir / "events.jsonl").stat().st_mtime_ns:
+                return out
+        except OSError:
+            return None
+        return None
+
+    def build(self, run_dir: Path) -> Path:
+        """The recording of ``run_dir``, exported under the run's lock unless a fresh one appeared meanwhile."""
+        key = str(run_dir.resolve())
+        with self._guard:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:
+            out = self.fresh(run_dir)
+            if out is not None:
+                return out
+            with self._guard:
+                self.builds += 1
+            return self._export(run_dir)

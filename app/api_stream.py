@@ -156,6 +156,15 @@ class EventHub:
             self._subs.add(sub)
         return sub
 
+    def try_subscribe(self, loop: asyncio.AbstractEventLoop, max_clients: int) -> _Subscriber | None:
+        """``subscribe``, or None when ``max_clients`` clients are already subscribed."""
+        with self._lock:
+            if len(self._subs) >= max_clients:
+                return None
+            sub = _Subscriber(loop, self._maxlen)
+            self._subs.add(sub)
+        return sub
+
     def unsubscribe(self, sub: _Subscriber) -> None:
         with self._lock:
             self._subs.discard(sub)

@@ -41,6 +41,7 @@ from websockets.sync.client import connect as ws_connect
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from app.api import ApiServer, create_api
 from app.api_stream import EventHub, json_safe
+from app.guard import RequestGuard
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.supervisor import Decision
@@ -77,7 +78,7 @@ def console() -> FakeConsole:
 
 @pytest.fixture
 def client(console: FakeConsole, runs: RunsFixture) -> TestClient:
-    return TestClient(create_api(console, TOKEN, runs.root))
+    return TestClient(create_api(console, TOKEN, runs.root), base_url="http://127.0.0.1")
 
 
 # -- auth ----------------------------------------------------------------------------------------------
@@ -297,7 +298,7 @@ def test_artifact_paths_cannot_leave_the_run_directory(client: TestClient, runs:
 def test_recording_is_501_until_the_exporter_exists(client: TestClient, runs: RunsFixture,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "app.recording", None)  # makes `from app.recording import ...` fail
-    r = client.get(f"/api/episodes/{runs.succeeded}/recording.rrd")
+    r = client.get(f"/api/episodes/{runs.succeeded}/recording.rrd", headers=AUTH)
     assert r.status_code == 501 and "app.recording could not be imported" in r.json()["detail"]
 
 
@@ -314,20 +315,22 @@ def test_recording_is_exported_once_per_event_log_version(client: TestClient, ru
     module.export_rrd = export_rrd  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, "app.recording", module)
     url = f"/api/episodes/{runs.succeeded}/recording.rrd"
-    first = client.get(url)
+    assert client.get(url).status_code == 401 and not calls  # building one needs the token
+    first = client.get(url, headers=AUTH)
     assert first.status_code == 200 and first.content == b"RRF2" + runs.succeeded.encode()
-    assert client.get(url).content == first.content and len(calls) == 1  # cached
+    assert client.get(url).content == first.content and len(calls) == 1  # cached, served to viewers too
     assert calls[0][0] == runs.root / runs.succeeded
     events = runs.root / runs.succeeded / "events.jsonl"
     os.utime(events, ns=(time.time_ns() + 10**9, time.time_ns() + 10**9))  # the log grew
-    assert client.get(url).status_code == 200 and len(calls) == 2
+    assert client.get(url).status_code == 401 and len(calls) == 1
+    assert client.get(url, headers=AUTH).status_code == 200 and len(calls) == 2
     assert not [p for p in (runs.root / runs.succeeded).iterdir() if p.name.startswith(".recording")]
 
 
 def test_recording_from_the_real_exporter(client: TestClient, runs: RunsFixture) -> None:
     pytest.importorskip("rerun")
     pytest.importorskip("app.recording")
-    r = client.get(f"/api/episodes/{runs.succeeded}/recording.rrd")
+    r = client.get(f"/api/episodes/{runs.succeeded}/recording.rrd", headers=AUTH)
     assert r.status_code == 200, r.text
     assert r.content[:4] == b"RRF2"  # rerun's file header
     assert f'filename="{runs.succeeded}.rrd"' in r.headers["content-disposition"]
@@ -468,7 +471,9 @@ FUZZ_CASES = ([(label, GenerationMode.POSITIVE) for label in FUZZED_OPERATIONS]
 
 
 def _schema(console: FakeConsole, runs: RunsFixture) -> schemathesis.BaseSchema:
-    return schemathesis.openapi.from_asgi("/openapi.json", create_api(console, TOKEN, runs.root))
+    # schemathesis' ASGI client sends Host: testserver
+    api = create_api(console, TOKEN, runs.root, guard=RequestGuard(allowed_hosts=("testserver",)))
+    return schemathesis.openapi.from_asgi("/openapi.json", api)
 
 
 def test_every_operation_is_fuzzed(console: FakeConsole, runs: RunsFixture) -> None:
