@@ -1,0 +1,1 @@
+"""``novaplan sim serve``: the simulated world served over the real services' contracts."""
