@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from app.resume import add_parser as add_resume_parser
+from app.resume import write_run_options
 from novaplan_core.backends.registry import (
     REAL_MODELS_HELP,
     ROLE_CHOICES,
@@ -128,6 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed,
                                progress=progress, listeners=[bar], planner=make_planner(args.vlm, task.goal, cfg),
                                **_backends(args, cfg, world))
+        write_run_options(runner.log.dir, args, seed)  # what `novaplan resume` rebuilds the episode from
         def stop(runner: EpisodeRunner = runner) -> None:
             interrupted.set()
             runner.stop_event.set()
@@ -219,6 +222,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from app.bench_console import ConsoleBenchConfig, run_console_benchmark
 
         result = run_console_benchmark(ConsoleBenchConfig(seed=args.seed), progress=_progress)
+    elif args.suite == "reliability":
+        from app.bench_reliability import ReliabilityBenchConfig, run_reliability_benchmark
+
+        rel = ReliabilityBenchConfig(seed=args.seed, kills=args.kills)
+        result = run_reliability_benchmark(rel, runs_dir=Path(args.runs_dir) / "bench_reliability", progress=_progress)
     else:  # argparse restricts the choices
         raise NovaPlanError(f"unknown benchmark suite {args.suite!r}")
     if args.json:
@@ -305,13 +313,16 @@ def build_parser() -> argparse.ArgumentParser:
                           "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world", "tasks", "console"],
+    bench.add_argument("suite", choices=["core", "world", "tasks", "console", "reliability"],
                        help="core: the grounding stages on one rendered rollout; world: simulated video "
                             "generation speed and the scorer's precision at 1; tasks: the simulated task "
                             "suite run autonomously (success per task and per step, recoveries, time per step) "
                             "with a PNG of per-step success; console: the operator console's scene update, "
                             "update rate during execution, click-to-acknowledgement in headless Chromium and "
-                            "update rate with 10 viewers")
+                            "update rate with 10 viewers; reliability: corrupt trajectories refused, API "
+                            "fuzz 5xx, SIGKILLs of an episode then export-rrd / Replay / resume, E-STOP -> hold")
+    bench.add_argument("--kills", type=int, default=10,
+                       help="reliability: SIGKILLs of the episode at random moments (default 10)")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
@@ -327,6 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     rrd.add_argument("out", metavar="OUT.rrd", help="the recording to write (open it with `rerun OUT.rrd`)")
     rrd.add_argument("--json", action="store_true", help="print the export summary as one JSON line")
     rrd.set_defaults(func=cmd_export_rrd)
+    add_resume_parser(sub)
     return p
 
 

@@ -41,6 +41,7 @@ place they are reordered for rerun.
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -51,15 +52,17 @@ from typing import TYPE_CHECKING, Any
 import novaplan_core  # noqa: F401
 
 # isort: split
-import cv2
 import mujoco
 import numpy as np
 import trimesh
 import viser.transforms as vtf
 
+from novaplan_core.atomic import TornArtifact, load_json, load_npz, load_rgb, read_jsonl
 from novaplan_core.errors import NovaPlanError
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.recording_artifacts import (
+    GROUNDING_FILE,
+    OBSERVATION_FILE,
     GroundingRecord,
     ObservationRecord,
     grounding_record,
@@ -74,6 +77,7 @@ if TYPE_CHECKING:
     from novaplan_core.planning.loop import EpisodeEvent
     from novaplan_core.sim.world import SimWorld
 
+log = logging.getLogger(__name__)
 APPLICATION_ID = "novaplan"
 """rerun application id of every NovaPlan recording."""
 POINT_STRIDE = 3
@@ -469,31 +473,34 @@ def _check_out_path(out_path: Path | str) -> Path:
     return out
 
 
-def read_events(run: Path) -> list[dict]:
-    """Every record of ``run/events.jsonl``; a torn last line (a crash mid-write) is dropped."""
-    lines = (run / "events.jsonl").read_text(encoding="utf-8").splitlines()
-    out = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            if i == len(lines) - 1:
-                break
-            raise RecordingError(f"{run / 'events.jsonl'} line {i + 1} is not JSON: {exc}") from exc
-    return out
+def read_events(run: Path, torn: list[str] | None = None) -> list[dict]:
+    """Every record of ``run/events.jsonl``; torn lines (a kill mid-write) are skipped.
+
+    Args:
+        torn: when given, a line naming the skipped lines is appended to it.
+    """
+    read = read_jsonl(run / "events.jsonl")
+    note = read.warning(run / "events.jsonl")
+    if note is not None and torn is not None:
+        torn.append(note)
+    return [e for e in read.records if "kind" in e]
 
 
-def _png(path: Path) -> tuple[bytes, np.ndarray] | None:
-    """(file bytes, (H, W, 3) uint8 RGB) of a PNG, or None if absent."""
+def _artifact(load: Callable[[Path], Any], path: Path, torn: list[str]) -> Any:
+    """``load(path)``; None when the file is absent, or torn (then a line naming it goes to ``torn``)."""
     if not path.is_file():
         return None
-    data = path.read_bytes()
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise RecordingError(f"{path} is not a readable image")
-    return data, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    try:
+        return load(path)
+    except TornArtifact as exc:
+        torn.append(str(exc))
+        return None
+
+
+def _png(path: Path, torn: list[str]) -> tuple[bytes, np.ndarray] | None:
+    """(file bytes, (H, W, 3) uint8 RGB) of a PNG, or None if absent or torn (reported in ``torn``)."""
+    rgb = _artifact(load_rgb, path, torn)
+    return (path.read_bytes(), rgb) if rgb is not None else None
 
 
 def _step_ids(run: Path, events: Sequence[dict]) -> list[int]:
@@ -501,50 +508,51 @@ def _step_ids(run: Path, events: Sequence[dict]) -> list[int]:
     return sorted(dirs | {int(e["step"]) for e in events if int(e.get("step", 0)) >= 1})
 
 
-def _export_step(r: _Recorder, run: Path, step: int, events: Sequence[dict], missing: list[str]) -> None:
+def _export_step(r: _Recorder, run: Path, step: int, events: Sequence[dict], missing: list[str],
+                 torn: list[str]) -> None:
     sd = run / f"step_{step:03d}"
     obs_ev = next((e for e in reversed(events) if e["kind"] == "observation"), None)
-    obs = read_observation(sd)
+    obs = _artifact(lambda p: read_observation(p.parent), sd / OBSERVATION_FILE, torn)
     t0 = obs.time_s if obs is not None else float(obs_ev.get("time_s", 0.0)) if obs_ev else None
     when = _When(step, sim_time=t0)
     if obs is None:
         missing.append(f"{sd.name}/observation.npz")
     T_world_cam = obs.T_world_cam if obs is not None else camera_pose()
     K = _intrinsics(obs) if obs is not None else default_intrinsics()
-    start = _png(sd / "start.png")
+    start = _png(sd / "start.png", torn)
     if start is not None or obs is not None:
         r.camera(when, start[1] if start else None, start[0] if start else None, obs, T_world_cam, K)
     traj_path, exec_path = sd / "trajectory.npz", sd / "executed.npz"
-    traj = dict(np.load(traj_path)) if traj_path.is_file() else None
+    traj = _artifact(load_npz, traj_path, torn)
+    if traj is not None and "Ts_world_tcp" not in traj:
+        torn.append(f"{traj_path}: no Ts_world_tcp (keys: {sorted(traj)}); not a trajectory the loop wrote; skipped")
+        traj = None
     open_m = GRIPPER_STROKE / 2.0
     if obs_ev is not None and obs_ev.get("q") is not None and t0 is not None:
         grip = obs.gripper if obs is not None else float(traj["gripper"][0]) if traj is not None else open_m
         r.robot_motion(step, np.array([t0]), np.asarray(obs_ev["q"])[None], np.array([grip]))
     for name, entity in (("grid_scored.png", "images/grid"), ("flow.png", "images/flow"), ("after.png", "images/after")):
-        img = _png(sd / name)
+        img = _png(sd / name, torn)
         if img is not None:
             r.image(when, entity, png=img[0])
-    grounding = read_grounding(sd)
+    grounding = _artifact(lambda p: read_grounding(p.parent), sd / GROUNDING_FILE, torn)
     if grounding is not None:
         r.grounding(when, grounding, T_world_cam)
     else:
         if any(e["kind"] == "grounded" for e in events):
             missing.append(f"{sd.name}/grounding.npz")
         hand_poses = sd / "execution_step" / "hand_poses.npz"
-        if hand_poses.is_file():
-            with np.load(hand_poses) as z:
-                r.hand(when, z["frame_indices"], z["T_camera_from_hand"], T_world_cam)
+        hp = _artifact(load_npz, hand_poses, torn)
+        if hp is not None and {"frame_indices", "T_camera_from_hand"} <= set(hp):
+            r.hand(when, hp["frame_indices"], hp["T_camera_from_hand"], T_world_cam)
     grasp = next((e for e in reversed(events) if e["kind"] == "grasp"), None)
     if grasp is not None:
         r.grasp(when, np.asarray(grasp["T_world_tcp"]), float(grasp.get("width_m") or 0.0))
     if traj is not None:
-        if "Ts_world_tcp" not in traj:
-            raise RecordingError(f"{sd / 'trajectory.npz'} has no Ts_world_tcp (keys: {sorted(traj)}); "
-                                 "it is not a trajectory the loop wrote")
         r.plan(when, traj["Ts_world_tcp"], traj.get("waypoints_world_tcp"))
-    if exec_path.is_file() and t0 is not None:
-        with np.load(exec_path) as z:
-            t, q = z["t"], z["q"]
+    executed = _artifact(load_npz, exec_path, torn) if t0 is not None else None
+    if executed is not None and {"t", "q"} <= set(executed):
+        t, q = executed["t"], executed["q"]
         if len(t):
             grip_t = (np.interp(t, traj["times"], traj["gripper"]) if traj is not None
                       else np.full(len(t), open_m))
@@ -564,7 +572,8 @@ def export_rrd(run_dir: Path | str, out_path: Path | str,
 
     Returns:
         Summary: ``out``, ``episode_id``, ``steps`` (count), ``step_ids``, ``entities`` (sorted
-        paths), ``missing`` (artifacts this run lacks, so their entities are absent), ``bytes``.
+        paths), ``missing`` (artifacts this run lacks, so their entities are absent), ``torn``
+        (one line per torn or corrupt file or event line that was skipped), ``bytes``.
 
     Raises:
         RecordingError: the run directory is missing or not a run directory, the output is
@@ -573,14 +582,15 @@ def export_rrd(run_dir: Path | str, out_path: Path | str,
     """
     run, out = _check_run_dir(run_dir), _check_out_path(out_path)
     say = progress or (lambda msg: None)
-    events = read_events(run)
+    torn: list[str] = []
+    events = read_events(run, torn)
     rr = _rerun()
     from novaplan_core.sim.scene import compile_scene
 
     start = next((e for e in events if e.get("kind") == "episode_started"), {})
     episode_id = str(start.get("episode_id") or run.name)
     summary_path = run / "closed_loop_summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    summary = _artifact(load_json, summary_path, torn)
     tmp = out.with_name(f".{out.name}.partial")
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=episode_id)
     try:
@@ -596,7 +606,7 @@ def export_rrd(run_dir: Path | str, out_path: Path | str,
             r.text(_When(0, wall_time=e.get("t")), e)
         for k, step in enumerate(steps):
             say(f"step {step} ({k + 1}/{len(steps)})")
-            _export_step(r, run, step, [e for e in events if e.get("step") == step], missing)
+            _export_step(r, run, step, [e for e in events if e.get("step") == step], missing, torn)
         rec.flush()
         rec.disconnect()
         if not tmp.is_file() or tmp.stat().st_size == 0:
@@ -605,7 +615,7 @@ def export_rrd(run_dir: Path | str, out_path: Path | str,
     finally:
         tmp.unlink(missing_ok=True)
     return {"out": str(out), "episode_id": episode_id, "steps": len(r.steps), "step_ids": sorted(r.steps),
-            "entities": sorted(r.entities), "missing": missing, "bytes": out.stat().st_size}
+            "entities": sorted(r.entities), "missing": missing, "torn": torn, "bytes": out.stat().st_size}
 
 
 # -- live ---------------------------------------------------------------------------------------------
@@ -698,7 +708,13 @@ class LiveRerunStreamer:
         self._log_offset += end
         for line in chunk[:end].decode("utf-8").splitlines():
             if line.strip():
-                e = json.loads(line)
+                try:
+                    e = json.loads(line)
+                except json.JSONDecodeError:  # a line torn by a killed writer: skip it, keep streaming
+                    log.warning("skipped a torn line of %s", path)
+                    continue
+                if not isinstance(e, dict):
+                    continue
                 self._log_events.append(e)
                 if e.get("kind") == "episode_started":
                     self._r.log(None, "episode", self._r.rr.TextDocument(

@@ -17,13 +17,13 @@ base frame; metres and radians throughout.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from novaplan_core.atomic import atomic_save_npz, load_npz
 from novaplan_core.errors import NovaPlanError
 
 if TYPE_CHECKING:
@@ -96,32 +96,31 @@ _R = TypeVar("_R", ObservationRecord, GroundingRecord)
 
 def _save(path: Path, record: ObservationRecord | GroundingRecord) -> Path:
     """Write a record's fields to ``path`` atomically: a reader never sees a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     arrays: dict[str, Any] = {f.name: np.asarray(getattr(record, f.name)) for f in fields(record)}
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
-    return path
+    return atomic_save_npz(path, **arrays)
 
 
 def _load(path: Path, cls: type[_R]) -> _R | None:
-    """The record saved at ``path`` (scalars back to Python, string arrays to tuples), or None."""
+    """The record saved at ``path`` (scalars back to Python, string arrays to tuples), or None.
+
+    Raises:
+        TornArtifact: the file is truncated or corrupt (a reader reports it and goes on).
+    """
     if not path.is_file():
         return None
     values: dict[str, Any] = {}
-    with np.load(path) as z:
-        missing = [f.name for f in fields(cls) if f.name not in z.files]
-        if missing:
-            raise NovaPlanError(f"{path} lacks {missing}; was it written by another version? Has: {z.files}")
-        for f in fields(cls):
-            a = z[f.name]
-            if a.ndim == 0:
-                values[f.name] = a.item()
-            elif a.dtype.kind == "U":
-                values[f.name] = tuple(str(s) for s in a)
-            else:
-                values[f.name] = a
+    z = load_npz(path)
+    missing = [f.name for f in fields(cls) if f.name not in z]
+    if missing:
+        raise NovaPlanError(f"{path} lacks {missing}; was it written by another version? Has: {sorted(z)}")
+    for f in fields(cls):
+        a = z[f.name]
+        if a.ndim == 0:
+            values[f.name] = a.item()
+        elif a.dtype.kind == "U":
+            values[f.name] = tuple(str(s) for s in a)
+        else:
+            values[f.name] = a
     return cls(**values)
 
 

@@ -10,17 +10,20 @@ touches the live episode or the operator session.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import mujoco
 import numpy as np
 import viser
 
 from app.recording import RobotPoser, event_text, read_events
+from novaplan_core.atomic import TornArtifact, load_npz, load_rgb
 from novaplan_core.errors import ConfigError
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
-from novaplan_core.recording_artifacts import read_observation
+from novaplan_core.recording_artifacts import OBSERVATION_FILE, read_observation
 from novaplan_core.sim.scene import CameraIntrinsics
 
 STEP_IMAGES = ("grid_scored.png", "flow.png", "start.png", "after.png", "selected_rollout/end_frame_rgb.png")
@@ -30,6 +33,7 @@ REPLAY_CLOUD_STRIDE = 3
 REPLAY_ROOT = "/replay"
 """Scene-tree prefix of everything the replay draws (hidden with the replay)."""
 NO_RUN = "(choose a run)"
+_T = TypeVar("_T")
 
 
 def list_runs(runs_root: Path) -> list[Path]:
@@ -39,16 +43,29 @@ def list_runs(runs_root: Path) -> list[Path]:
         return []
     found = [p.parent for p in root.glob("events.jsonl")] + [p.parent for p in root.glob("*/events.jsonl")]
     found += [p.parent for p in root.glob("*/*/events.jsonl")]
-    return sorted(set(found), key=lambda p: p.stat().st_mtime, reverse=True)
+    found = [p for p in set(found) if _inside(root, p)]  # a link out of the runs root is no run of ours
+    return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
 
 
-def _read_png(path: Path) -> np.ndarray | None:
-    import cv2
+def _inside(root: Path, run_dir: Path) -> bool:
+    """True if ``run_dir`` and its ``events.jsonl``, links resolved, lie inside ``root`` (resolved)."""
+    try:
+        top, d = root.resolve(strict=True), run_dir.resolve(strict=True)
+        events = (run_dir / "events.jsonl").resolve(strict=True)
+    except (OSError, RuntimeError):  # gone, or a link loop
+        return False
+    return d.is_relative_to(top) and events.is_relative_to(d)
 
+
+def _read(load: Callable[[Path], _T], path: Path, torn: list[str]) -> _T | None:
+    """``load(path)``, or None when the file is absent or torn (then a line naming it goes to ``torn``)."""
     if not path.is_file():
         return None
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    try:
+        return load(path)
+    except TornArtifact as exc:
+        torn.append(str(exc))
+        return None
 
 
 @dataclass
@@ -69,6 +86,8 @@ class ReplayStep:
     """(K,) executed time stamps, seconds."""
     q: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     """(K, 7) executed arm joints, radians."""
+    torn: list[str] = field(default_factory=list)
+    """One line per torn or corrupt file of the step that was skipped."""
 
 
 class RunReplay:
@@ -82,7 +101,9 @@ class RunReplay:
         self.dir = Path(run_dir)
         if not (self.dir / "events.jsonl").is_file():
             raise ConfigError(f"{self.dir} is not a run directory: it has no events.jsonl")
-        self.events = read_events(self.dir)
+        self.torn: list[str] = []
+        """Torn lines of the event log that were skipped (a killed writer), one line of text each."""
+        self.events = read_events(self.dir, self.torn)
         dirs = {int(p.name[5:]) for p in self.dir.glob("step_[0-9][0-9][0-9]") if p.name[5:].isdigit()}
         self.steps = sorted(dirs | {int(e.get("step", 0)) for e in self.events if int(e.get("step", 0)) >= 1})
 
@@ -97,6 +118,7 @@ class RunReplay:
                        f"{done.get('recoveries', 0)} recoveries")
         else:
             out.append("outcome: not finished (no episode_done in the log)")
+        out.extend(f"skipped: {line}" for line in self.torn)
         return out
 
     def step(self, k: int) -> ReplayStep:
@@ -108,10 +130,11 @@ class RunReplay:
         if k not in self.steps:
             raise ConfigError(f"step {k} is not in {self.dir.name}; steps: {self.steps}")
         sd = self.dir / f"step_{k:03d}"
-        images = {name: img for name in STEP_IMAGES if (img := _read_png(sd / name)) is not None}
+        torn: list[str] = []
+        images = {name: img for name in STEP_IMAGES if (img := _read(load_rgb, sd / name, torn)) is not None}
         lines = [t[2] for e in self.events if int(e.get("step", 0)) == k and (t := event_text(e)) is not None]
-        out = ReplayStep(k, images, lines)
-        obs = read_observation(sd)
+        out = ReplayStep(k, images, lines, torn=torn)
+        obs = _read(lambda p: read_observation(p.parent), sd / OBSERVATION_FILE, torn)
         if obs is not None:
             K = obs.K
             intr = CameraIntrinsics(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]),
@@ -121,12 +144,13 @@ class RunReplay:
             rgb = images.get("start.png")
             out.colors = (rgb[uv[:, 1], uv[:, 0]] if rgb is not None and rgb.shape[:2] == obs.depth.shape
                           else np.full((len(pts), 3), 200, np.uint8))
-        if (sd / "trajectory.npz").is_file():
-            with np.load(sd / "trajectory.npz") as z:
-                out.planned_tcp = np.asarray(z["Ts_world_tcp"])[:, :3, 3]
-        if (sd / "executed.npz").is_file():
-            with np.load(sd / "executed.npz") as z:
-                out.t, out.q = np.asarray(z["t"]), np.asarray(z["q"])
+        traj = _read(load_npz, sd / "trajectory.npz", torn)
+        if traj is not None and "Ts_world_tcp" in traj:
+            out.planned_tcp = np.asarray(traj["Ts_world_tcp"])[:, :3, 3]
+        executed = _read(load_npz, sd / "executed.npz", torn)
+        if executed is not None and {"t", "q"} <= set(executed):
+            out.t, out.q = np.asarray(executed["t"]), np.asarray(executed["q"])
+        out.lines.extend(f"skipped: {line}" for line in torn)
         return out
 
 
@@ -214,15 +238,25 @@ class ReplayPanel:
         return runs
 
     def _open_selected(self) -> None:
-        if self.run.value != NO_RUN:
-            self.load(self._runs_root / self.run.value)
+        # The dropdown's value comes from any connected browser, which may send any string: only a
+        # name the chooser lists now (a run under --runs-dir, links resolved) is opened.
+        name = str(self.run.value)
+        if name == NO_RUN:
+            return
+        runs = {str(p.relative_to(self._runs_root)): p for p in list_runs(self._runs_root)}
+        if name not in runs:
+            self.summary.content = f"Not a run under --runs-dir: {name[:120]!r}. Press *Refresh runs*."
+            return
+        self.load(runs[name])
 
     def load(self, run_dir: Path | str) -> RunReplay:
         """Open a run directory and show its first step.
 
         Raises:
-            ConfigError: not a run directory, or it has no steps.
+            ConfigError: not a run directory under the runs root (links resolved), or it has no steps.
         """
+        if not _inside(self._runs_root, Path(run_dir)):
+            raise ConfigError(f"{run_dir} is not a run directory under the runs root {self._runs_root}")
         replay = RunReplay(run_dir)
         if not replay.steps:
             raise ConfigError(f"{replay.dir} has no steps to replay")

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from novaplan_core.atomic import atomic_save_npz
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.episode import EpisodeLog, new_episode_id
 from novaplan_core.errors import (
@@ -25,6 +26,7 @@ from novaplan_core.errors import (
     EpisodeAborted,
     GraspError,
     IKError,
+    NovaPlanError,
     PerceptionError,
     PlanningError,
     TrackingError,
@@ -47,6 +49,16 @@ from novaplan_core.planning.loop_candidates import CandidateStage, _Candidates
 from novaplan_core.planning.loop_grounding import GroundingStage
 from novaplan_core.planning.planner import OfflinePlanner, Planner, StepTarget
 from novaplan_core.planning.postprocess import RecoveryPlan
+from novaplan_core.planning.resume import (
+    LoopProgress,
+    ResumeState,
+    capture_physics,
+    recorded_observation,
+    restore_physics,
+    save_state,
+    set_aside_interrupted,
+    task_scalars,
+)
 from novaplan_core.planning.strategic import plan_strategic
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.recording_artifacts import write_observation
@@ -88,6 +100,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         grasp_proposer: Any = None, imaginer: Imaginer | None = None,
         hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
         injections: tuple[Injection, ...] = (), planner: Planner | None = None,
+        resume: ResumeState | None = None,
     ):
         """Args:
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
@@ -105,6 +118,8 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 VLM planner, or by default the offline one (perception and the goal text).
             injections: failures to inject into the simulated world (``sim.injection``), for
                 recovery demos; the critic has to notice them from the camera.
+            resume: continue the interrupted episode this state was saved by (``planning.resume``), in
+                its run directory ``runs_root/<episode_id>``, appending to its event log.
         """
         self.world = world
         self.task = task
@@ -123,8 +138,9 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self.grasp_proposer = grasp_proposer
         self.hand_backend = hand_estimator
         self.planner: Planner = planner or OfflinePlanner(task.goal, cfg.planner)
-        self.episode_id = new_episode_id(task.name, seed)
-        self.log = EpisodeLog(Path(runs_root), self.episode_id)
+        self._resume = resume
+        self.episode_id = resume.episode_id if resume is not None else new_episode_id(task.name, seed)
+        self.log = EpisodeLog(Path(runs_root), self.episode_id, reopen=resume is not None)
         self.robot = robot_factory(self.log.dir) if robot_factory is not None else None
         self._external_obs: Observation | None = None
         self.injector = Injector(world, tuple(injections), seed=seed) if injections else None
@@ -258,6 +274,52 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self._external_obs = ext
         return ext
 
+    def _save_progress(self, progress: LoopProgress) -> None:
+        """Keep what ``novaplan resume`` needs to continue after this step (``planning.resume``)."""
+        with self.world.lock:
+            physics, sizes = capture_physics(self.world.model, self.world.data)
+        state = ResumeState(episode_id=self.episode_id, task=self.task.name, seed=self.seed, progress=progress,
+                            task_state=task_scalars(self.task), physics=physics,
+                            model_sizes=(sizes[0], sizes[1], sizes[2], sizes[3]))
+        try:
+            save_state(self.log.dir, state)
+        except OSError as exc:  # a full disk must not stop the robot; the run just cannot be resumed from here
+            self._emit("resume_state_failed", progress.step, {"error": f"{type(exc).__name__}: {exc}"})
+
+    def _restore(self, state: ResumeState) -> LoopProgress:
+        """Put the world, the task's bookkeeping and the planner back where ``state`` was saved."""
+        with self.world.lock:
+            restore_physics(self.world.model, self.world.data, state)
+        for k, v in state.task_state.items():
+            if k in vars(self.task) and type(getattr(self.task, k)) is type(v):
+                setattr(self.task, k, v)
+        carried = state.progress
+        moved = set_aside_interrupted(self.log.dir, carried.step)
+        warmed = self._warm_planner(carried.step)
+        self.log.event("episode_resumed", carried.step, episode_id=self.episode_id, from_step=carried.step + 1,
+                       history=[p.record() for p in carried.history], last_failed=carried.last_failed,
+                       set_aside=moved, planner_views=warmed, sim_time_s=float(self.world.data.time),
+                       note="the failed step is planned afresh" if carried.last_failed else "")
+        self.progress(f"resumed after step {carried.step} (set aside: {moved or 'nothing'})")
+        return carried
+
+    def _warm_planner(self, last_step: int) -> int:
+        """Show the offline planner the recorded start views of the done steps (its receptacle and socket maps
+        remember views in which a block did not hide them); returns how many views it saw."""
+        if not isinstance(self.planner, OfflinePlanner):  # a VLM planner carries nothing between calls
+            return 0
+        seen = 0
+        for k in range(1, last_step + 1):
+            obs = recorded_observation(self.log.dir / f"step_{k:03d}")
+            if obs is None:
+                continue
+            try:
+                self.planner.structure(obs, ())
+                seen += 1
+            except NovaPlanError as exc:
+                self.log.event("planner_warmup_skipped", k, error=f"{type(exc).__name__}: {exc}")
+        return seen
+
     def run(self, max_steps: int | None = None) -> EpisodeResult:
         """Run the episode to the goal, an abort or an error; ``max_steps`` caps the executed steps."""
         t0 = time.time()
@@ -266,22 +328,32 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         reset_watch = getattr(self.task, "reset_watch", None)
         if reset_watch is not None:
             reset_watch()
-        self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name, goal=self.task.goal,
-                       seed=self.seed, config=self.cfg.to_dict(), robot_source=self.world.scene.info.robot_source)
-        steps_done, recoveries, error, success = 0, 0, None, False
-        recovered, executed = 0, 0
+        if self._resume is None:
+            self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name,
+                           goal=self.task.goal, seed=self.seed, config=self.cfg.to_dict(),
+                           robot_source=self.world.scene.info.robot_source)
+            carried = LoopProgress()
+        else:
+            carried = self._restore(self._resume)
+        steps_done, recoveries, error, success = carried.steps_done, carried.recoveries, None, False
+        recovered, executed = carried.recovered, carried.executed
+        self.timings = list(carried.timings)
+        self._plan, self._planned = list(carried.plan), carried.planned
         # each step may fail and be recovered max_recovery_attempts times; one more attempt after that
         # pauses for the operator (``_recovery``), who may grant it
         budget = self.task.steps_total * (1 + self.cfg.planner.max_recovery_attempts) + 1
         max_steps = budget if max_steps is None else min(max_steps, budget)
-        self._granted = 0
-        step = 0
+        self._granted = carried.granted
+        step = carried.step
         try:
-            last_failed = False
-            history: list[Proposal] = []
-            constraint = None
+            last_failed = carried.last_failed
+            history: list[Proposal] = list(carried.history)
+            constraint = carried.constraint
+            # a resumed failed step is planned afresh (its target's analysis is not kept; ``planning.resume``)
             failed: tuple[Proposal, StepTarget] | None = None
-            attempts = 0
+            attempts = carried.attempts
+            if self._resume is None:
+                self._save_progress(carried)
             while step < max_steps + self._granted:
                 step += 1
                 self._check_stop()
@@ -352,7 +424,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 t = time.time()
                 result = self._execute(step, proposal, traj)
                 timing["execute_s"] = time.time() - t
-                np.savez(self.log.step_dir(step) / "executed.npz", t=result.t_log, q=result.q_log,
+                atomic_save_npz(self.log.step_dir(step) / "executed.npz", t=result.t_log, q=result.q_log,
                          completed=result.completed, stopped=result.stopped)
                 self._emit("executed", step, {"completed": result.completed, "stopped": result.stopped,
                                               "duration_s": result.duration_s,
@@ -391,6 +463,13 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 steps_done = truth
                 self._emit("step_done", step, {"success": verdict.success}, success=verdict.success)
                 self.progress(f"step {step}: {'ok' if verdict.success else 'FAILED'} - {verdict.reason}")
+                self._save_progress(LoopProgress(
+                    step=step, history=tuple(history), constraint=constraint,
+                    failed=failed[0] if failed is not None else None,
+                    failed_frame=failed[1].frame if failed is not None else None, attempts=attempts,
+                    last_failed=last_failed, plan=tuple(self._plan), planned=self._planned, granted=self._granted,
+                    recoveries=recoveries, recovered=recovered, executed=executed, steps_done=steps_done,
+                    timings=tuple(self.timings)))
             steps_done = self.task.steps_succeeded(self.world)
             success = steps_done >= self.task.steps_total
         except Exception as exc:  # the log survives every failure

@@ -8,6 +8,7 @@ import time
 import mujoco
 import numpy as np
 
+from novaplan_core.atomic import atomic_save_npy, atomic_save_npz, atomic_write_bytes
 from novaplan_core.backends.media import encode_mp4
 from novaplan_core.errors import (
     IKError,
@@ -273,7 +274,7 @@ class GroundingStage(LoopBase):
         report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
                                   base_data=base, carried=carried)
         sd = self.log.step_dir(step)
-        np.savez(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
+        atomic_save_npz(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
                  Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
         write_execution_step(sd / "execution_step", grounded, obs.T_world_cam)
         self._emit("trajectory_planned", step,
@@ -285,9 +286,9 @@ class GroundingStage(LoopBase):
         """NovaPlan's ``step_NNN/selected_rollout/``: the executed rollout's video, end frame and depth."""
         out = self.log.step_dir(step) / "selected_rollout"
         out.mkdir(parents=True, exist_ok=True)
-        (out / f"rgb_video_{rollout.fps}fps.mp4").write_bytes(encode_mp4(rollout.frames, fps=rollout.fps))
+        atomic_write_bytes(out / f"rgb_video_{rollout.fps}fps.mp4", encode_mp4(rollout.frames, fps=rollout.fps))
         self.log.write_image(step, "selected_rollout/end_frame_rgb.png", rollout.frames[-1])
-        np.save(out / "end_frame_depth_m.npy", analysis.depth_metric[-1].astype(np.float32))
+        atomic_save_npy(out / "end_frame_depth_m.npy", analysis.depth_metric[-1].astype(np.float32))
         self.log.write_json(out / "rollout.json", {
             "rollout_id": rollout.rollout_id, "seed": rollout.seed, "backend": rollout.backend, "fps": rollout.fps,
             "num_frames": int(len(rollout.frames)), "proposal": rollout.proposal.record(),

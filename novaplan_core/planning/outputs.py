@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from novaplan_core.atomic import atomic_save_npy, atomic_save_npz, atomic_write_json
 from novaplan_core.planning.grounding import GroundedMotion
 
 TRANSFORM_CONVENTION = (
@@ -20,17 +20,17 @@ def write_execution_step(out_dir: Path, grounded: GroundedMotion, T_world_cam: n
     out_dir.mkdir(parents=True, exist_ok=True)
     rel = grounded.relative_ee_transforms.astype(np.float64)
     idx = grounded.frame_indices.astype(np.int64)
-    np.save(out_dir / "relative_ee_transforms.npy", rel)
-    np.save(out_dir / "relative_ee_frame_indices.npy", idx)
-    np.savez(
+    atomic_save_npy(out_dir / "relative_ee_transforms.npy", rel)
+    atomic_save_npy(out_dir / "relative_ee_frame_indices.npy", idx)
+    atomic_save_npz(
         out_dir / "execution_step.npz", relative_ee_transforms=rel, relative_ee_frame_indices=idx,
         selected_flow=np.array(grounded.flow_source), object_motion_transforms=grounded.Ts_motion_cam,
         object_motion_relative_transforms=rel,
     )
-    np.save(out_dir / "ee_trajectory_world.npy", grounded.Ts_world_tcp)
+    atomic_save_npy(out_dir / "ee_trajectory_world.npy", grounded.Ts_world_tcp)
     is_hand = grounded.flow_source == "hand"
     if is_hand:  # the hand pose track the gripper follows, relative to the motion onset
-        np.savez(out_dir / "hand_poses.npz", T_camera_from_hand=grounded.Ts_motion_cam, frame_indices=idx)
+        atomic_save_npz(out_dir / "hand_poses.npz", T_camera_from_hand=grounded.Ts_motion_cam, frame_indices=idx)
     obj = grounded.switch_record["object_flow"]
     gaps = np.diff(idx).tolist()
     record = {
@@ -69,5 +69,5 @@ def write_execution_step(out_dir: Path, grounded: GroundedMotion, T_world_cam: n
             "T_world_camera": T_world_cam.tolist(),
         },
     }
-    (out_dir / "execution_step.json").write_text(json.dumps(record, indent=2))
+    atomic_write_json(out_dir / "execution_step.json", record)
     return out_dir
