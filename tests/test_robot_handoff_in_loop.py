@@ -102,8 +102,8 @@ class ApproveOnceThenAbort:
 def test_hand_flow_asks_the_hand_service_for_the_chosen_video(tmp_path, monkeypatch):
     from novaplan_core.backends.novaplan_hand import NovaPlanHandFlowClient
     from novaplan_core.planning import planner
-    from novaplan_core.planning.imagination import SimImaginer
     from novaplan_core.sim.flaws import FlawRates
+    from novaplan_core.sim.imaginer import SimImaginer
     from novaplan_core.sim.video_model import SimVideoModel
     from tests.fakes.novaplan_flow_hand import HandKnobs, make_hand_app
     from tests.fakes.novaplan_services import serve

@@ -66,7 +66,8 @@ def make_imaginer(video: str, depth: str, world: Any) -> Any:
     """Where the loop's rollouts come from: the simulated world, or a video service + depth service."""
     _check("video", video)
     _check("depth", depth)
-    from novaplan_core.planning.imagination import ServiceImaginer, SimImaginer
+    from novaplan_core.planning.imagination import ServiceImaginer
+    from novaplan_core.sim.imaginer import SimImaginer
     from novaplan_core.sim.video_model import SimVideoModel
 
     if video == "sim":

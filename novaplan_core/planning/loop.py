@@ -34,7 +34,7 @@ from novaplan_core.errors import (
 )
 from novaplan_core.planning import decisions
 from novaplan_core.planning.grounding import GroundedMotion
-from novaplan_core.planning.imagination import Imaginer, SimImaginer
+from novaplan_core.planning.imagination import Imaginer
 from novaplan_core.planning.loop_base import (  # noqa: F401  (re-exported: the loop's public records)
     HEADLESS_TICK_S,
     MAX_REGENERATIONS,
@@ -59,17 +59,12 @@ from novaplan_core.planning.resume import (
     set_aside_interrupted,
     task_scalars,
 )
+from novaplan_core.planning.roles import Cell, Task
 from novaplan_core.planning.strategic import plan_strategic
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.recording_artifacts import write_observation
-from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import JointTrajectory
-from novaplan_core.sim.hand_estimator import SimHandEstimator
-from novaplan_core.sim.injection import Injection, Injector
-from novaplan_core.sim.tasks.base import Task
-from novaplan_core.sim.video_model import SimVideoModel
-from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
 from novaplan_core.types import Observation, Proposal
 
@@ -91,15 +86,15 @@ def regrasp_proposal(plan: RecoveryPlan, failed: Proposal, regular: Proposal, at
 
 
 class EpisodeRunner(CandidateStage, GroundingStage):
-    """Runs one episode of a task on the simulated world under a supervisor."""
+    """Runs one episode of a task in a cell (the simulated world, or one mirrored on a real FR3) under a supervisor."""
 
     def __init__(
-        self, world: SimWorld, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
+        self, world: Cell, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
         grasp_proposer: Any = None, imaginer: Imaginer | None = None,
         hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
-        injections: tuple[Injection, ...] = (), planner: Planner | None = None,
+        injections: Sequence[object] = (), planner: Planner | None = None,
         resume: ResumeState | None = None,
     ):
         """Args:
@@ -107,7 +102,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 to wall-clock time so an operator can watch and stop it (the console).
             grasp_proposer: grasp backend (see ``backends.registry``); default the built-in sampler.
             imaginer: where rollouts come from (see ``planning.imagination``); default the
-                simulated video model.
+                cell's (``Cell.default_imaginer``: the simulated video model).
             hand_estimator: a ``HandEstimator`` backend (NovaPlan's hand-flow service) for hand
                 flow; None uses the simulated estimator on simulated videos.
             robot_factory: ``factory(run_dir) -> robot`` for an external robot (the file handoff):
@@ -116,7 +111,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 simulated FR3 alone.
             planner: proposes, ranks, verifies and picks recoveries (``planning.planner``): the
                 VLM planner, or by default the offline one (perception and the goal text).
-            injections: failures to inject into the simulated world (``sim.injection``), for
+            injections: failures for the cell to inject (``sim.injection.Injection``), for
                 recovery demos; the critic has to notice them from the camera.
             resume: continue the interrupted episode this state was saved by (``planning.resume``), in
                 its run directory ``runs_root/<episode_id>``, appending to its event log.
@@ -132,9 +127,11 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self.paused = threading.Event()
         self.realtime_factor = realtime_factor
         self.kin = Fr3Kinematics(world.model)
-        self.controller = SimArmController(world.scene, world.data, self.kin)
-        self.imaginer: Imaginer = imaginer or SimImaginer(SimVideoModel(world))
-        self.hand_estimator = SimHandEstimator()
+        roles = world.roles(task, self.kin, injections=tuple(injections), seed=seed)
+        self.controller = roles.controller
+        self.imaginer: Imaginer = imaginer or world.default_imaginer()
+        self.hand_estimator = roles.hand_estimator
+        self.evaluator = roles.evaluator
         self.grasp_proposer = grasp_proposer
         self.hand_backend = hand_estimator
         self.planner: Planner = planner or OfflinePlanner(task.goal, cfg.planner)
@@ -143,7 +140,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self.log = EpisodeLog(Path(runs_root), self.episode_id, reopen=resume is not None)
         self.robot = robot_factory(self.log.dir) if robot_factory is not None else None
         self._external_obs: Observation | None = None
-        self.injector = Injector(world, tuple(injections), seed=seed) if injections else None
+        self.injector = roles.injector
         self.timings: list[StepTiming] = []
         self._plan: list[Proposal] = []
         """Strategic mode: the best plan's actions not yet executed (the first is the current step's)."""
@@ -320,14 +317,17 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 self.log.event("planner_warmup_skipped", k, error=f"{type(exc).__name__}: {exc}")
         return seen
 
+    def _steps_held(self, verified: int) -> int:
+        """The task's steps that hold, from the cell's evaluator (ground truth, reported, never decided on);
+        without one, ``verified``: the steps verification passed."""
+        return self.evaluator.steps_succeeded() if self.evaluator is not None else verified
+
     def run(self, max_steps: int | None = None) -> EpisodeResult:
         """Run the episode to the goal, an abort or an error; ``max_steps`` caps the executed steps."""
         t0 = time.time()
-        openings = getattr(self.task, "drawer_openings", None)
-        self.world.reset(self.seed, layout=self.task.layout(), drawer_openings=openings() if openings else None)
-        reset_watch = getattr(self.task, "reset_watch", None)
-        if reset_watch is not None:
-            reset_watch()
+        self.world.start_episode(self.task, self.seed)
+        if self.evaluator is not None:
+            self.evaluator.reset()
         if self._resume is None:
             self.log.event("episode_started", 0, episode_id=self.episode_id, task=self.task.name,
                            goal=self.task.goal, seed=self.seed, config=self.cfg.to_dict(),
@@ -450,7 +450,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                     step_proposal = proposal if proposal.mode != "non_prehensile" else failed[0] if failed else proposal
                     failed = (step_proposal, target)
                 timing["verify_s"] = time.time() - t
-                truth = self.task.steps_succeeded(self.world)
+                truth = self._steps_held(len(history))
                 self._emit("verified", step, {"success": verdict.success, "reason": verdict.reason,
                                               "error_m": verdict.error_m, "ground_truth_steps": truth},
                            success=verdict.success, reason=verdict.reason)
@@ -470,7 +470,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                     last_failed=last_failed, plan=tuple(self._plan), planned=self._planned, granted=self._granted,
                     recoveries=recoveries, recovered=recovered, executed=executed, steps_done=steps_done,
                     timings=tuple(self.timings)))
-            steps_done = self.task.steps_succeeded(self.world)
+            steps_done = self._steps_held(steps_done)
             success = steps_done >= self.task.steps_total
         except Exception as exc:  # the log survives every failure
             error = f"{type(exc).__name__}: {exc}"
@@ -478,7 +478,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             self._emit(kind, step, {"message": error, "error_type": type(exc).__name__,
                                     "traceback": traceback.format_exc()},
                        message=error, error_type=type(exc).__name__)
-            steps_done = self.task.steps_succeeded(self.world)
+            steps_done = self._steps_held(steps_done)
             success = steps_done >= self.task.steps_total  # ground truth: the goal may stand all the same
         wall = time.time() - t0
         res = EpisodeResult(

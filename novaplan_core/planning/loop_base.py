@@ -22,10 +22,8 @@ from novaplan_core.perception.props import receptacle_kind
 from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning.imagination import Imaginer
 from novaplan_core.planning.planner import Planner
+from novaplan_core.planning.roles import Cell, Evaluator, RolloutHandEstimator, Task
 from novaplan_core.robot.kinematics import Fr3Kinematics
-from novaplan_core.sim.hand_estimator import SimHandEstimator
-from novaplan_core.sim.tasks.base import Task
-from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
 
 Listener = Callable[["EpisodeEvent"], None]
@@ -112,7 +110,7 @@ class EpisodeResult:
 class LoopBase:
     """State and plumbing of a running episode (set up by ``EpisodeRunner.__init__``)."""
 
-    world: SimWorld
+    world: Cell
     task: Task
     supervisor: Supervisor
     cfg: NovaPlanConfig
@@ -123,7 +121,8 @@ class LoopBase:
     realtime_factor: float
     kin: Fr3Kinematics
     imaginer: Imaginer
-    hand_estimator: SimHandEstimator
+    hand_estimator: RolloutHandEstimator
+    evaluator: Evaluator | None
     hand_backend: Any
     grasp_proposer: Any
     planner: Planner
@@ -157,14 +156,14 @@ class LoopBase:
         """Tick callback: tell listeners the world moved, and keep sim time near wall time if asked."""
         t_wall0, t_sim0 = time.monotonic(), None
 
-        watch = getattr(self.task, "watch", None)
+        evaluator = self.evaluator
 
         def tick(t_sim: float) -> None:
             nonlocal t_sim0, t_wall0
             if t_sim0 is None:
                 t_sim0 = t_sim
-            if watch is not None:  # ground-truth bookkeeping of the task's success check (never a decision)
-                watch(self.world)
+            if evaluator is not None:  # ground-truth bookkeeping of the task's success check (never a decision)
+                evaluator.watch()
             self._emit("tick", step)
             if self.paused.is_set():  # hold here: the controller steps no physics until resumed or stopped
                 t_held = time.monotonic()

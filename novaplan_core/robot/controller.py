@@ -17,6 +17,7 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import mujoco
 import numpy as np
@@ -24,7 +25,6 @@ import numpy as np
 from novaplan_core.errors import ConfigError, UnsafeTrajectory
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import GRIPPER_MAX, JointTrajectory, hold
-from novaplan_core.sim.scene import SceneModel
 
 KP = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0]) * 3.0
 """Joint stiffness, N·m/rad (critically damped against the diagonal of M(q))."""
@@ -62,10 +62,35 @@ class ExecutionResult:
     t_log: np.ndarray
 
 
+class ArmModel(Protocol):
+    """The compiled MuJoCo model of an FR3 cell and where the arm lives in it (``sim.scene.SceneModel`` is one)."""
+
+    model: mujoco.MjModel
+    arm_qpos_adr: np.ndarray
+    """(7,) qpos addresses of the arm joints."""
+    arm_dof_adr: np.ndarray
+    """(7,) dof addresses of the arm joints."""
+    arm_actuators: np.ndarray
+    """(7,) actuator ids of the arm's torque motors."""
+    finger_actuators: np.ndarray
+    """(2,) actuator ids of the finger position servos."""
+    tcp_site_id: int
+    """Site id of the TCP."""
+
+
+class ArmController(Protocol):
+    """Runs a validated joint trajectory on an arm (the simulated FR3's ``SimArmController`` is one)."""
+
+    def execute(self, traj: JointTrajectory, *, stop_event: threading.Event | None = None,
+                on_tick: Callable[[float], None] | None = None, tick_every_s: float = 0.05) -> ExecutionResult:
+        """Track ``traj`` from now; ``on_tick(t_s)`` every ``tick_every_s`` of arm time; stop on ``stop_event``."""
+        ...
+
+
 class SimArmController:
     """Runs trajectories on the MuJoCo FR3 by stepping ``data`` in the calling thread."""
 
-    def __init__(self, scene: SceneModel, data: mujoco.MjData, kin: Fr3Kinematics) -> None:
+    def __init__(self, scene: ArmModel, data: mujoco.MjData, kin: Fr3Kinematics) -> None:
         self.grip_override: float | None = None
         """When set, the finger servos get this half-opening (m) whatever the trajectory says (fault injection)."""
         """Bind the controller to a scene, its live ``MjData`` and the arm kinematics."""

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
+from novaplan_core.errors import ConfigError
+from novaplan_core.planning.roles import CellRoles
+from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.sim.render import ExtraGeoms, RGBDCamera
 from novaplan_core.sim.scene import (
     BLOCK_SIZE,
@@ -17,6 +22,9 @@ from novaplan_core.sim.scene import (
     reset_data,
 )
 from novaplan_core.types import Observation
+
+if TYPE_CHECKING:
+    from novaplan_core.planning.imagination import Imaginer
 
 WORKSPACE_XY = ((0.35, 0.62), (-0.25, 0.25))
 """Region of the table where blocks are laid out, ((x_min, x_max), (y_min, y_max)), metres."""
@@ -55,7 +63,8 @@ class SimWorld:
     """Owns the MuJoCo model and data of the running episode.
 
     ``lock`` guards ``data``: the physics thread holds it while stepping, viewers
-    take it briefly to copy poses.
+    take it briefly to copy poses. It is a ``planning.roles.Cell``: the episode loop observes it
+    and gets its simulated roles (controller, hand estimator, ground truth, injection) from it.
     """
 
     def __init__(self, seed: int = 0, scene: SceneModel | None = None, layout: dict[str, np.ndarray] | None = None,
@@ -148,3 +157,31 @@ class SimWorld:
             d.time = self.data.time
         mujoco.mj_forward(self.model, d)
         return d
+
+    def start_episode(self, task: Any, seed: int) -> None:
+        """Lay out ``task``'s start for ``seed``: its objects' poses and drawer openings (a ``sim.tasks`` task)."""
+        openings = getattr(task, "drawer_openings", None)
+        self.reset(seed, layout=task.layout(), drawer_openings=openings() if openings else None)
+
+    def roles(self, task: Any, kin: Fr3Kinematics, *, injections: Sequence[object], seed: int) -> CellRoles:
+        """The simulated cell's roles for one episode: the FR3 controller on ``data``, the simulated hand
+        estimator, the task's ground-truth predicates, and the injector of ``injections``."""
+        from novaplan_core.robot.controller import SimArmController
+        from novaplan_core.sim.hand_estimator import SimHandEstimator
+        from novaplan_core.sim.injection import Injection, Injector
+        from novaplan_core.sim.tasks.evaluator import TaskEvaluator
+
+        bad = [i for i in injections if not isinstance(i, Injection)]
+        if bad:
+            raise ConfigError(f"injections must be sim.injection.Injection values; got {bad!r}")
+        injector = Injector(self, tuple(i for i in injections if isinstance(i, Injection)), seed=seed) \
+            if injections else None
+        return CellRoles(controller=SimArmController(self.scene, self.data, kin), hand_estimator=SimHandEstimator(),
+                         evaluator=TaskEvaluator(task, self), injector=injector)
+
+    def default_imaginer(self) -> Imaginer:
+        """The embedded simulated video model, rendering from this world's scene."""
+        from novaplan_core.sim.imaginer import SimImaginer
+        from novaplan_core.sim.video_model import SimVideoModel
+
+        return SimImaginer(SimVideoModel(self))
