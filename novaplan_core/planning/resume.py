@@ -31,11 +31,11 @@ import numpy as np
 
 import novaplan_core
 from novaplan_core.atomic import TornArtifact, atomic_save_npz, load_npz, load_rgb
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import NovaPlanError
 from novaplan_core.planning.loop_base import StepTiming
 from novaplan_core.planning.postprocess import ConstraintContext, Ordering
 from novaplan_core.recording_artifacts import OBSERVATION_FILE, read_observation
-from novaplan_core.sim.scene import CameraIntrinsics
 from novaplan_core.types import Observation, Proposal
 
 RESUME_FORMAT = 1
