@@ -71,3 +71,7 @@ class BackendJobNotFound(BackendError):
 
 class PlanningError(NovaPlanError):
     """The high-level planner could not produce a usable proposal set or plan."""
+
+
+class GoalError(ConfigError):
+    """A goal text the offline planner cannot use: words outside its grammar, or objects not in view."""

@@ -1,11 +1,11 @@
 """Offline planning for FMB-like assembly goals: which part goes where, in which order, and is it there.
 
-The goal text names a board ("the red board") and coloured parts ("the purple
-U-shaped part", "the yellow bar", "the green arch"); each part is either inserted
+The goal's steps (``planning.goal_grammar``) name a board ("the red board") and coloured parts
+("the purple U-shaped part", "the yellow bar", "the green arch"); each part is either inserted
 into its socket on the board or laid across the U's two arms. The orderings are the
 physical one (a part laid across the U needs the U seated under it: across an empty
-socket it would rest 20 mm lower and block the U's way in) and, when the goal says
-"first / then / finally / in this order", the order of mention. They become ``ORDER:``
+socket it would rest 20 mm lower and block the U's way in) and, when the goal's words give an
+order ("first / then / finally / in this order"), the order of mention. They become ``ORDER:``
 lines of the constraint context, so proposals that break them are dropped by the same
 filter as the VLM's.
 
@@ -18,25 +18,24 @@ perceived once and kept; later views refresh it whenever every socket is seen ag
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from novaplan_core.backends.schemas import FINISH_ACTION
-from novaplan_core.errors import ConfigError, PerceptionError
+from novaplan_core.errors import ConfigError, GoalError, PerceptionError
 from novaplan_core.perception.fmb import (
     FLAT_SPREAD_M,
     PART_HEIGHTS_M,
-    PART_SHAPE_WORDS,
     PerceivedBoard,
     PerceivedPart,
     perceive_board,
     perceive_part,
     yaw_gap_deg,
 )
-from novaplan_core.perception.segmentation import HSV_RANGES, colour_of
+from novaplan_core.perception.segmentation import colour_of
+from novaplan_core.planning.goal_grammar import GoalPlan, parse_goal
 from novaplan_core.planning.part_seating import PartPlace
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
@@ -67,12 +66,8 @@ PUSH_MIN_M = 0.012
 controllable), metres."""
 TURNS = {"u": 1, "bar": 2, "arch": 2}
 """Turns about z that map each part onto its socket footprint."""
-_COLOURS = "|".join(HSV_RANGES)
-_PART = re.compile(rf"\b({_COLOURS})\s+(?:{'|'.join(f'(?P<{k}>{v})' for k, v in PART_SHAPE_WORDS.items())})\b")
-_BOARD = re.compile(rf"\b({_COLOURS})\s+(?:fmb\s+)?(?:board|base|fixture)\b")
-_ACROSS = re.compile(r"\b(across|on top of|rest(?:s|ing)? on|bridg\w*|over the (?:two )?arms)\b")
-_ORDERED = re.compile(r"\b(first|then|finally|after(?:wards)?|in this order|next|last)\b")
-
+PART_KINDS = ("u", "bar", "arch")
+"""The grammar's kinds of FMB parts (``goal_grammar.ObjectRef.kind``)."""
 
 @dataclass(frozen=True)
 class AssemblyStep:
@@ -95,47 +90,46 @@ class AssemblyStep:
         return f"insert the {self.part} into its socket on the {self.onto}"
 
 
-def _part_name(colour: str, shape: str) -> str:
-    return f"{colour} {'U-shaped part' if shape == 'u' else shape}"
+def assembly_steps(plan: GoalPlan) -> tuple[str, list[AssemblyStep]] | None:
+    """(board, steps in the order named) of a plan that assembles parts; None when it moves no part.
+
+    Raises:
+        GoalError: the plan also has steps that are not part of an assembly, or names no board.
+    """
+    parts = [s for s in plan.steps if s.obj.kind in PART_KINDS]
+    if not parts:
+        return None
+    others = [s.description for s in plan.steps if s.obj.kind not in PART_KINDS]
+    if others:
+        raise GoalError(f"goal {plan.text!r}: an assembly goal moves parts only; cannot also {'; '.join(others)}")
+    board = next((s.target for s in parts if s.target is not None and s.target.kind == "board"), None)
+    if board is None:
+        raise GoalError(f"goal {plan.text!r} names no board whose sockets the parts go into")
+    steps: list[AssemblyStep] = []
+    for s in parts:
+        name = s.obj.name
+        if any(a.part == name for a in steps):
+            continue  # a part placed twice: its first step counts
+        if s.relation == "across" and s.target is not None:
+            steps.append(AssemblyStep(name, s.obj.kind, str(s.obj.colour), "across", s.target.name))
+        else:
+            steps.append(AssemblyStep(name, s.obj.kind, str(s.obj.colour), "seat", board.name))
+    return board.name, steps
 
 
 def assembly_goal(goal: str) -> tuple[str, list[AssemblyStep]] | None:
-    """(board, steps in the order named) of an FMB assembly goal; None when the goal is not one.
-
-    Raises:
-        ConfigError: an assembly goal whose "across" step has no U part to rest on.
-    """
-    low = goal.lower()
-    board = _BOARD.search(low)
-    mentions = [(m.start(), m.end(), m.group(1), next(k for k in PART_SHAPE_WORDS if m.group(k)))
-                for m in _PART.finditer(low)]
-    if board is None or not mentions or not re.search(r"\b(socket|assembl\w*|insert)", low):
-        return None
-    board_name = f"{board.group(1)} board"
-    u = next((f"{c} U-shaped part" for _, _, c, s in mentions if s == "u"), None)
-    steps: list[AssemblyStep] = []
-    for i, (_, end, colour, shape) in enumerate(mentions):
-        name = _part_name(colour, shape)
-        if any(s.part == name for s in steps):
-            continue  # a later mention of a part already placed ("the arms of the purple U")
-        clause = low[end: mentions[i + 1][0] if i + 1 < len(mentions) else len(low)]
-        names_u = bool(re.search(r"\bu\b|u-shaped", clause)) or (i + 1 < len(mentions) and mentions[i + 1][3] == "u")
-        # only the bar is laid across the U in this kit
-        across = shape == "bar" and _ACROSS.search(clause) is not None and names_u
-        if across and u is None:
-            raise ConfigError(f"goal {goal!r} lays the {name} across a U but names no coloured U part")
-        onto = u if across and u is not None else board_name
-        steps.append(AssemblyStep(name, shape, colour, "across" if across else "seat", onto))
-    return board_name, steps
+    """(board, steps in the order named) of an FMB assembly goal; None when the goal is not one."""
+    return assembly_steps(parse_goal(goal))
 
 
-def assembly_orderings(goal: str, steps: Sequence[AssemblyStep]) -> ConstraintContext:
+def assembly_orderings(goal: str | GoalPlan, steps: Sequence[AssemblyStep]) -> ConstraintContext:
     """The orderings of the assembly: the U under the bar (physics), and the goal's order when it states one."""
+    plan = goal if isinstance(goal, GoalPlan) else parse_goal(goal)
     out: list[Ordering] = []
     for s in steps:
         if s.relation == "across":
             out.append(Ordering(s.onto, s.part, f"the {s.part} rests on the arms of the seated {s.onto}"))
-    if _ORDERED.search(goal.lower()):
+    if plan.ordered:
         for a, b in zip(steps[:-1], steps[1:]):
             if not any(o.first == a.part and o.then == b.part for o in out):
                 out.append(Ordering(a.part, b.part, "the goal names this order"))
@@ -172,11 +166,11 @@ class StepCheck:
 class AssemblyPlan:
     """The offline planner's assembly branch: structure, proposals and the critic's check, from the camera."""
 
-    def __init__(self, goal: str, board: str, steps: Sequence[AssemblyStep], min_horizon: int = 1,
+    def __init__(self, goal: str | GoalPlan, board: str, steps: Sequence[AssemblyStep], min_horizon: int = 1,
                  max_horizon: int = 6):
         if not steps:
             raise ConfigError(f"goal {goal!r} names no part to assemble")
-        self.goal = goal
+        self.goal = goal.text if isinstance(goal, GoalPlan) else goal
         self.board = board
         self.steps = tuple(steps)
         self.orderings = assembly_orderings(goal, self.steps)
@@ -184,9 +178,11 @@ class AssemblyPlan:
         self._board: PerceivedBoard | None = None
 
     @classmethod
-    def from_goal(cls, goal: str, min_horizon: int = 1, max_horizon: int = 6) -> AssemblyPlan | None:
-        parsed = assembly_goal(goal)
-        return None if parsed is None else cls(goal, parsed[0], parsed[1], min_horizon, max_horizon)
+    def from_goal(cls, goal: str | GoalPlan, min_horizon: int = 1, max_horizon: int = 6) -> AssemblyPlan | None:
+        """The assembly of a goal text or plan; None when it moves no FMB part."""
+        plan = goal if isinstance(goal, GoalPlan) else parse_goal(goal)
+        parsed = assembly_steps(plan)
+        return None if parsed is None else cls(plan, parsed[0], parsed[1], min_horizon, max_horizon)
 
     # -------------------------------------------------------------- perception
 
@@ -370,4 +366,5 @@ class AssemblyPlan:
         return None
 
 
-__all__ = ["AssemblyPlan", "AssemblyStep", "StepCheck", "assembly_goal", "assembly_orderings", "step_action"]
+__all__ = ["AssemblyPlan", "AssemblyStep", "StepCheck", "assembly_goal", "assembly_orderings", "assembly_steps",
+           "step_action"]

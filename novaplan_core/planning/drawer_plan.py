@@ -1,10 +1,10 @@
 """Offline planning for drawer goals: open drawers, or search them for a hidden block.
 
-Two goal shapes, both read from the goal text alone:
+Two goal shapes, both read from the goal's steps (``planning.goal_grammar``):
 
-* **open**: "Grasp the green handle of the drawer and pull it ... open": every drawer whose handle
-  colour the goal names is pulled open, in the order named.
-* **search**: the goal also names a block and a receptacle it goes into ("... open the drawer with
+* **open**: "Grasp the green handle of the drawer and pull it ... open": every drawer the goal's open
+  steps name is pulled open, in the order named.
+* **search**: the goal also puts a block into a receptacle ("... open the drawer with
   the black handle first and look inside; if the red block is not there, open the drawer with the
   green handle. Then take the red block out ... into the white cup"). The block's drawer is unknown,
   so the plan is conditional and made one step at a time (greedy mode, paper Sec. 3.2: exploratory
@@ -20,7 +20,6 @@ simulator's record of where the block was hidden.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -29,9 +28,10 @@ import numpy as np
 from novaplan_core.backends.schemas import FINISH_ACTION
 from novaplan_core.config import PlannerConfig
 from novaplan_core.errors import PerceptionError
-from novaplan_core.perception.props import KINDS, perceive_receptacle
+from novaplan_core.perception.props import perceive_receptacle
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_object
-from novaplan_core.perception.segmentation import HSV_RANGES, KNOWN_COLOURS, colour_mask, colour_of
+from novaplan_core.perception.segmentation import colour_mask, colour_of
+from novaplan_core.planning.goal_grammar import GoalPlan, parse_goal
 from novaplan_core.planning.placement_rules import Placement, drawer_action, is_inside, placement_action
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
@@ -51,17 +51,19 @@ HANDLE_MIN_PIXELS = 40
 OPENED_SHIFT_M = 0.08
 """A drawer whose handle is seen this far from where it was first seen is open (whatever the critic
 said of the step that pulled it), metres: two thirds of a 12 cm slide."""
-_BLOCK_COLOURS = "|".join(HSV_RANGES)
-_PROP_COLOURS = "|".join(KNOWN_COLOURS)
-_PUT = re.compile(rf"\b({_BLOCK_COLOURS}) block\b[^.;]*?\b(?:in|into|inside)\b[^.;]*?\b({_PROP_COLOURS}) "
-                  rf"({'|'.join(KINDS)})\b")
-"""A block going into a receptacle: "... the red block out of the drawer and put it into the white cup"."""
 
 
-def search_target(goal: str) -> Placement | None:
-    """The block a drawer goal has found and put away ("... put the red block into the white cup"), or None."""
-    m = _PUT.search(goal.lower())
-    return Placement(f"{m.group(1)} block", f"{m.group(2)} {m.group(3)}") if m is not None else None
+def search_target(goal: str | GoalPlan) -> Placement | None:
+    """The block a drawer goal puts into a receptacle ("... put the red block into the white cup"), or None."""
+    plan = goal if isinstance(goal, GoalPlan) else parse_goal(goal)
+    put = [s for s in plan.steps if s.verb == "place" and s.relation == "into" and s.target is not None
+           and s.target.kind == "cup"]
+    return Placement(put[0].obj.name, put[0].target.name) if put and put[0].target is not None else None
+
+
+def drawers_to_open(plan: GoalPlan) -> list[str]:
+    """The drawers the goal's open steps name, in order ("black drawer", ...)."""
+    return [s.obj.name for s in plan.steps if s.verb == "open"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,12 @@ class DrawerPlan:
     """The block to find and the receptacle to put it into; None for a plain opening goal."""
     first_seen: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
     """Drawer -> (3,) handle centroid when first seen, world frame (filled as the episode goes)."""
+
+    @classmethod
+    def from_plan(cls, plan: GoalPlan) -> DrawerPlan:
+        """The drawers to open and, when the goal also puts a block into a receptacle, the search for it."""
+        drawers = tuple(drawers_to_open(plan))
+        return cls(drawers, search_target(plan) if drawers else None)
 
     @property
     def searching(self) -> bool:

@@ -31,15 +31,13 @@ from novaplan_core.perception.scene_state import PerceivedObject, perceive_block
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.planning.annotate import draw_contact_star
 from novaplan_core.planning.assembly_plan import AssemblyPlan
-from novaplan_core.planning.drawer_plan import DrawerPlan, search_target
+from novaplan_core.planning.drawer_plan import DrawerPlan
+from novaplan_core.planning.goal_grammar import offline_branch, parse_goal
 from novaplan_core.planning.placement_rules import (
     Placement,
-    drawer_goal,
     is_inside,
     placement_action,
-    placement_goal,
     pour_action,
-    pour_goal,
 )
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
@@ -123,10 +121,22 @@ class StepTarget:
 
 @runtime_checkable
 class Planner(Protocol):
-    """What the loop and the beam search ask of a high-level planner."""
+    """What the loop and the beam search ask of a high-level planner.
+
+    Its capabilities are declared here, not sniffed: whether it ranks the loop's candidates itself
+    (``ranks_candidates``), its task-specific refinement of a rubric score (``refine``), and the
+    scene memory grounding may use (``receptacles``, ``assembly``; None when it keeps none).
+    """
 
     name: str
     goal: str
+    ranks_candidates: bool
+    """True: the loop's candidates are ranked by ``rank`` over the grid image (a VLM); False: by the
+    geometric rubric (``planning.scorer``), then ``refine``."""
+    receptacles: ReceptacleMap | None
+    """The receptacles' poses from their last clear views, for seating a block in one a block now covers."""
+    assembly: AssemblyPlan | None
+    """The FMB assembly steps and the parts' places, when the planner reads the goal as an assembly."""
 
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
         """Task decomposition, coupling and horizon (greedy h = 1 or strategic h = N)."""
@@ -147,6 +157,10 @@ class Planner(Protocol):
 
     def recovery_mode(self, current: Observation, target: StepTarget, proposal: Proposal) -> RecoveryPlan:
         """Re-grasp, or one push at one contact point (with the annotated image and prompt P)."""
+        ...
+
+    def refine(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, start: Observation) -> Score:
+        """The rubric's ``score`` of ``rollout`` with the planner's task-specific check (identity if it has none)."""
         ...
 
 
@@ -171,11 +185,19 @@ class VLMPlanner:
     """
 
     name = "vlm"
+    ranks_candidates = True
+    receptacles: ReceptacleMap | None = None
+    """A VLM keeps no scene memory between calls."""
+    assembly: AssemblyPlan | None = None
 
     def __init__(self, vlm: VLM, goal: str, cfg: PlannerConfig | None = None):
         self.vlm = vlm
         self.goal = _check_goal(goal)
         self.cfg = cfg or PlannerConfig()
+
+    def refine(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, start: Observation) -> Score:
+        """The VLM's ranking is its whole judgement: ``score`` unchanged."""
+        return score
 
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
         cfg = self.cfg
@@ -280,25 +302,31 @@ class OfflinePlanner:
     """
 
     name = "offline"
+    ranks_candidates = False
 
     def __init__(self, goal: str, cfg: PlannerConfig | None = None):
         self.goal = _check_goal(goal)
         self.cfg = cfg or PlannerConfig()
-        self.receptacle_goal = placement_goal(self.goal)
+        self.plan = parse_goal(self.goal)
+        """The goal's steps, read by the goal grammar (``planning.goal_grammar``; GoalError if it cannot)."""
+        branch = offline_branch(self.plan)
+        self.receptacle_goal = [Placement(s.obj.name, s.target.name) for s in self.plan.steps
+                                if s.target is not None] if branch == "receptacle" else []
         """Block -> container/slot pairs when the goal puts blocks into things (else a stacking goal)."""
         self.receptacles = ReceptacleMap()
         """The receptacles' poses from their last clear views: a block over one hides its outline."""
-        self.can = None if self.receptacle_goal else pour_goal(self.goal)
+        self.can = self.plan.steps[0].obj.name if branch == "pour" else None
         """The watering can to pour with, when the goal is watering."""
-        self.drawers = [] if self.receptacle_goal or self.can else drawer_goal(self.goal)
-        """Drawers to pull open, in order, when the goal is about drawers."""
-        self.drawer_plan = DrawerPlan(tuple(self.drawers), search_target(self.goal) if self.drawers else None)
+        self.drawer_plan = DrawerPlan.from_plan(self.plan) if branch == "drawer" else DrawerPlan(())
         """The drawers' plan: open them all, or search them for the block the goal names (``drawer_plan``)."""
-        self.assembly = AssemblyPlan.from_goal(self.goal, self.cfg.min_horizon, self.cfg.max_horizon)
+        self.drawers = list(self.drawer_plan.drawers)
+        """Drawers to pull open, in order, when the goal is about drawers."""
+        self.assembly = (AssemblyPlan.from_goal(self.plan, self.cfg.min_horizon, self.cfg.max_horizon)
+                         if branch == "assembly" else None)
         """The FMB assembly steps and orderings, when the goal assembles parts on a board."""
         self.order: list[str] = []
-        if not self.receptacle_goal and not self.drawers and not self.can and self.assembly is None:
-            self.rules = RulePlanner(self.goal)
+        if branch == "stack":
+            self.rules = RulePlanner(self.goal, self.plan)
             self.order = list(self.rules.order)
 
     def _receptacle_state(self, obs: Observation) -> tuple[list[Placement], list[Placement], dict[str, PerceivedObject]]:

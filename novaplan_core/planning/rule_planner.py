@@ -1,19 +1,18 @@
 """Offline planner (greedy, h = 1): proposes the next sub-goal from the goal text and the camera.
 
-It reads the stacking order from the goal (colour words, bottom first), perceives
-which blocks already stand on which (colour masks + depth, never simulator
-state), and proposes the next placement, worded as the paper words its actions.
+It reads the stacking order from the goal's placements (``planning.goal_grammar``: "put the
+green block on the red block, then ...", or a tower named bottom first), perceives which blocks
+already stand on which (colour masks + depth, never simulator state), and proposes the next
+placement, worded as the paper words its actions.
 """
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
-from novaplan_core.errors import PerceptionError
+from novaplan_core.errors import GoalError, PerceptionError
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_blocks
-from novaplan_core.perception.segmentation import HSV_RANGES
+from novaplan_core.planning.goal_grammar import GoalPlan, parse_goal, understood
 from novaplan_core.priors.blocks import BLOCK_SIZE
 from novaplan_core.types import Observation, Proposal
 
@@ -28,14 +27,37 @@ STACK_Z_TOL_M = 0.015
 """... when their tops differ by one block height within this, metres."""
 
 
-def stacking_order(goal: str) -> list[str]:
-    """Colours in the order the goal names them (bottom first)."""
-    words = re.findall(r"[a-z]+", goal.lower())
-    order: list[str] = []
-    for w in words:
-        if w in HSV_RANGES and w not in order:
-            order.append(w)
+def tower_order(plan: GoalPlan) -> list[str]:
+    """Block colours of one tower, bottom first, from a plan of block-on-block placements.
+
+    Raises:
+        GoalError: a step that is not a block put on a block, or placements that do not make one
+            tower (two blocks on one, one block on two, a loop).
+    """
+    on: dict[str, str] = {}
+    for s in plan.steps:
+        if s.verb != "place" or s.relation != "on" or s.obj.kind != "block" or s.target is None \
+                or s.target.kind != "block":
+            raise GoalError(f"goal {plan.text!r}: {s.description!r} is not a block put on a block; {understood()}")
+        upper, lower = str(s.obj.colour), str(s.target.colour)
+        if upper in on or lower in on.values() or upper == lower:
+            raise GoalError(f"goal {plan.text!r}: the placements do not make one tower (the {upper} block on "
+                            f"the {lower} block conflicts with another placement); give one tower at a time")
+        on[upper] = lower
+    bases = [lo for lo in on.values() if lo not in on]
+    if len(bases) != 1:
+        raise GoalError(f"goal {plan.text!r}: the placements make {len(bases)} towers or a loop; "
+                        "give one tower at a time")
+    order = [bases[0]]
+    above = {lo: up for up, lo in on.items()}
+    while order[-1] in above:
+        order.append(above[order[-1]])
     return order
+
+
+def stacking_order(goal: str) -> list[str]:
+    """Colours of the goal's tower, bottom first (``tower_order`` of ``parse_goal(goal)``)."""
+    return tower_order(parse_goal(goal))
 
 
 def perceived_on(upper: PerceivedObject, lower: PerceivedObject) -> bool:
@@ -79,11 +101,11 @@ def action_text(obj: str, target: str) -> str:
 class RulePlanner:
     """Greedy next-step proposer for stacking goals."""
 
-    def __init__(self, goal: str):
+    def __init__(self, goal: str, plan: GoalPlan | None = None):
         self.goal = goal
-        self.order = stacking_order(goal)
+        self.order = tower_order(plan if plan is not None else parse_goal(goal))
         if len(self.order) < 2:
-            raise PerceptionError(f"goal {goal!r} names fewer than two block colours; cannot plan a stack")
+            raise GoalError(f"goal {goal!r} names fewer than two block colours; cannot plan a stack")
 
     def propose(self, obs: Observation) -> Proposal:
         """The next placement, or the FINISH action when the tower stands."""
