@@ -18,7 +18,7 @@ import numpy as np
 from novaplan_core.planning.annotate import STAR_RED, STAR_SIZE_PX, draw_contact_star, star_polygon
 from novaplan_core.types import Observation
 
-CROP_SIZE_PX = (96, 64)
+CROP_SIZE_PX = (112, 56)
 """Width and height of the region around the contact that is enlarged, observation pixels."""
 CROP_ZOOM = 4
 """Enlargement of that region (the crop image is ``CROP_SIZE_PX * CROP_ZOOM``)."""

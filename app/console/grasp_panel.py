@@ -62,15 +62,15 @@ class GraspPanel(KindPanel):
         self._chosen: int | None = None
         gui = server.gui
         with self.panel_folder(gui, "Grasp"):
-            self.info = gui.add_markdown("_No grasp choice yet._")
-            self.legend = gui.add_markdown("", visible=False)
-            self.show_filtered = gui.add_checkbox("Show filtered-out grasps", False)
             self.index = gui.add_number("Grasp index", 0, min=0, step=1, disabled=True,
                                         hint="A candidate that passed the filters; click one in 3D to fill this in.")
             self.keep = self.approve_button(gui, "Keep grasp",
                                             lambda: Decision("approve", note="console: keep the chosen grasp"),
                                             color="green")
             self.pick = self.button(gui.add_button("Pick grasp", disabled=True), self._picked)
+            self.info = gui.add_markdown("_No grasp choice yet._")
+            self.legend = gui.add_markdown("", visible=False)
+            self.show_filtered = gui.add_checkbox("Show filtered-out grasps", False)
         self._controls.append(self.index)
         self.watch(self.index)
         if control is not None:

@@ -81,8 +81,8 @@ class ProposalPanel(KindPanel):
         super().__init__("review_proposal", submit, gate)
         self._baseline: dict[str, str] = {}
         gui = server.gui
+        # The fields and the buttons first (in view under the Decision folder), the context below them.
         with self.panel_folder(gui, "Proposal"):
-            self.list = gui.add_markdown("_No proposal yet._")
             self.action = gui.add_text("Proposal action", "", multiline=True, disabled=True)
             self.track = gui.add_text("Track object", "", disabled=True)
             self.target = gui.add_text("Target object", "", disabled=True,
@@ -92,6 +92,7 @@ class ProposalPanel(KindPanel):
                                                lambda: Decision("approve", note="console: approve proposal"),
                                                color="green")
             self.edit = self.button(gui.add_button("Submit proposal edit", disabled=True), self._edited)
+            self.list = gui.add_markdown("_No proposal yet._")
             self.tree = gui.add_markdown("", visible=False)
         self._controls += [self.action, self.track, self.target, self.mode]
         if control is not None:

@@ -102,11 +102,13 @@ class RecoveryPanel(KindPanel):
                                     hint="Pixel row of the star; or click the object in the 3D view.")
             self.mode = gui.add_dropdown("Recovery mode", MODES, initial_value="non_prehensile", disabled=True)
             self.finger = gui.add_dropdown("Contact finger", FINGERS, initial_value="index", disabled=True)
-            self.prompt = gui.add_text("Prompt P", "", multiline=True, disabled=True)
+            # The buttons before the long fields, so that they are in view under the Decision folder.
             self.approve = self.approve_button(gui, "Approve recovery",
                                                lambda: Decision("approve", note="console: approve recovery"),
                                                color="green")
             self.edit = self.button(gui.add_button("Submit recovery edit", disabled=True), self._edited)
+            self.prompt = gui.add_text("Prompt P", "", multiline=True, disabled=True,
+                                       hint="Sent with Approve too (the line above the button names an edit).")
             self.image = gui.add_image(PLACEHOLDER, label="Full view (white box: the zoomed part)", format="jpeg",
                                        jpeg_quality=90, visible=False)
         for field in (self.u, self.v):  # the field shows what is sent: a click's tenth of a pixel too
