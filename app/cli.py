@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from app.resume import add_parser as add_resume_parser
@@ -103,6 +104,15 @@ def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> d
     }
 
 
+def _task_for(args: argparse.Namespace, task: Any) -> Any:
+    """``task``, or with ``--goal`` its scene with the operator's goal (judged by the goal's own steps)."""
+    if getattr(args, "goal", None) is None:
+        return task
+    from novaplan_core.sim.tasks.goal_task import GoalTask
+
+    return GoalTask(task, args.goal)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from app.progress import RolloutProgressBar
     from novaplan_core.planning.loop import EpisodeRunner
@@ -120,8 +130,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         if interrupted.is_set():
             break
         seed = args.seed + k
-        task = make_task(args.task, seed)
+        task = _task_for(args, make_task(args.task, seed))
         world = world_for(task, seed, world)
+        if args.goal is not None and args.vlm == "offline":
+            from novaplan_core.sim.tasks.goal_task import check_goal_in_scene
+
+            check_goal_in_scene(task, world, seed)  # GoalError (exit 2) before anything moves
         _progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed}")
         def progress(msg: str, k: int = k) -> None:
             _progress(f"  ep {k + 1}: {msg}")
@@ -143,7 +157,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         episodes.append({**res.to_json(), "error": res.error})
     rate = sum(e["success"] for e in episodes) / len(episodes)
     errors = sum(e["error"] is not None for e in episodes)
-    summary = {"task": args.task, "seed": args.seed, "episodes": episodes, "success_rate": rate, "errors": errors}
+    summary = {"task": args.task, "goal": task.goal, "seed": args.seed, "episodes": episodes, "success_rate": rate, "errors": errors}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -170,7 +184,7 @@ def cmd_console(args: argparse.Namespace) -> int:
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer,
                      api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
-                     injections=parse_injections(args.inject))
+                     injections=parse_injections(args.inject), goal=args.goal)
     stream = None
     signals = contextlib.ExitStack()
     try:
@@ -212,6 +226,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
         result = run_tasks_benchmark(args.trials, args.seed, tasks=tasks, runs_dir=Path(args.runs_dir),
                                      figure=Path(args.figure) if args.figure else None, progress=_progress)
+    elif args.suite == "goals":
+        from novaplan_core.bench.goals import run_goals_benchmark
+
+        if args.file is None:
+            raise NovaPlanError("bench goals needs --file FILE (one goal a line, optionally 'task_name: goal')")
+        result = run_goals_benchmark(Path(args.file), args.trials, args.seed, runs_dir=Path(args.runs_dir),
+                                     limit=args.limit, progress=_progress)
     elif args.suite == "world":
         from novaplan_core.bench.world import run_world_benchmark
 
@@ -264,6 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--task", default="block_stacking", help="task of the simulated suite (default: block_stacking)")
         sp.add_argument("--seed", type=int, default=0, help="seed of the first episode; layouts and rollouts follow it")
+        sp.add_argument("--goal", default=None, metavar="TEXT",
+                        help="the goal in your own words, on --task's scene (default: the task's own goal); the "
+                             "offline planner reads it by its grammar (novaplan_core/planning/goal_grammar.py) and "
+                             "refuses, exit 2, words it cannot use or objects the camera does not see; with "
+                             "--vlm openai the text goes to the VLM as is")
         sp.add_argument("--runs-dir", default="runs", help="where episode run directories are written (default: runs)")
         sp.add_argument("--rollouts", type=int, default=None,
                         help=f"L, rollouts per proposal (default {PlannerConfig.rollouts_per_proposal})")
@@ -313,11 +339,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world", "tasks", "console", "reliability"],
+    bench.add_argument("suite", choices=["core", "world", "tasks", "goals", "console", "reliability"],
                        help="core: the grounding stages on one rendered rollout; world: simulated video "
                             "generation speed and the scorer's precision at 1; tasks: the simulated task "
                             "suite run autonomously (success per task and per step, recoveries, time per step) "
-                            "with a PNG of per-step success; console: the operator console's scene update, "
+                            "with a PNG of per-step success; goals: the goal texts of --file run on seeded suite "
+                            "scenes, success per goal judged by the goal's own steps; console: the operator "
+                            "console's scene update, "
                             "update rate during execution, click-to-acknowledgement in headless Chromium and "
                             "update rate with 10 viewers; reliability: corrupt trajectories refused, API "
                             "fuzz 5xx, SIGKILLs of an episode then export-rrd / Replay / resume, E-STOP -> hold")
@@ -328,6 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
     bench.add_argument("--trials", type=int, default=3, help="tasks: episodes per task (default 3)")
     bench.add_argument("--tasks", default=None, help="tasks: comma-separated subset of the suite (default: all)")
+    bench.add_argument("--file", default=None,
+                       help="goals: a goal file, one goal a line, optionally prefixed 'task_name: ' for its scene "
+                            "(default scene block_stacking); '#' lines are comments")
+    bench.add_argument("--limit", type=int, default=None, help="goals: run only the file's first N goals")
     bench.add_argument("--runs-dir", default="runs", help="tasks: where episodes and the figure go (default: runs)")
     bench.add_argument("--figure", default=None,
                        help="tasks: PNG path of the per-step success figure (default: in --runs-dir)")

@@ -28,6 +28,7 @@ import viser
 from app.console.control import ControlGate, answer_gate
 from app.console.decision_panel import DecisionPanel, MotionPanel, RolloutChoicePanel
 from app.console.flow_panel import FlowPanel
+from app.console.goal_box import GoalBox
 from app.console.grasp_panel import GraspPanel
 from app.console.grasp_view import GraspView, key_configurations
 from app.console.panel_base import KindPanel
@@ -40,7 +41,7 @@ from app.console.scene_view import SceneView, add_layer_controls
 from app.console.status import ConsoleStatus, RolloutProgressView
 from app.console.verification_panel import VerificationPanel
 from novaplan_core.config import NovaPlanConfig
-from novaplan_core.errors import ConfigError
+from novaplan_core.errors import ConfigError, GoalError
 from novaplan_core.sim.injection import Injection
 from novaplan_core.sim.tasks import make_task, make_world
 from novaplan_core.sim.world import SimWorld
@@ -78,6 +79,8 @@ class ConsoleApp:
             watch). None: a fresh ``secrets.token_urlsafe`` one; see ``api_token``.
         injections: failures to inject into the simulated world (``novaplan_core.sim.injection``),
             for recovery demos.
+        goal: The goal in the operator's words on the task's scene (None: the task's own goal); the
+            "Goal" box starts with it and stays editable while no episode runs.
     """
 
     def __init__(
@@ -95,6 +98,7 @@ class ConsoleApp:
         api_port: int | None = None,
         api_token: str | None = None,
         injections: tuple[Injection, ...] = (),
+        goal: str | None = None,
     ):
         self._injections = tuple(injections)
         self._realtime_factor = realtime_factor
@@ -106,7 +110,11 @@ class ConsoleApp:
         self._cfg = cfg or NovaPlanConfig()
         self._runs_root = Path(runs_root)
         self._autostart = autostart
-        self._world = make_world(make_task(task_name, seed), seed)  # the task's scene, props included
+        base_task = make_task(task_name, seed)
+        self._task_goal = base_task.goal
+        self._goal = goal.strip() if goal and goal.strip() else base_task.goal
+        self._goal_box: GoalBox | None = None
+        self._world = make_world(base_task, seed)  # the task's scene, props included
         self._session = OperatorSession()
         self._session.listeners.append(self._on_request)
         self._progress_view: RolloutProgressView | None = None
@@ -220,6 +228,8 @@ class ConsoleApp:
         self._progress_view = RolloutProgressView(server.gui, self._status,
                                                   order=self._decisions.status.order + 0.5)
         self._control = control = ControlGate(server, self._api_token, order=self._decisions.control_order)
+        self._goal_box = GoalBox(server, self._goal, self._task_goal, control=control,
+                                 order=self._decisions.control_order + 0.1)
         self._scene = SceneView(server, self._world)
         self._grasp_view = GraspView(server, self._world)
         submit = self._submit
@@ -248,7 +258,10 @@ class ConsoleApp:
                                   port=self._api_port)
             self._api.start()
         if self._autostart:
-            self.start_episode()
+            try:
+                self.start_episode()
+            except GoalError:  # shown in the goal box; the operator edits it and presses Start
+                self._decisions.set_start_available(True)
         else:
             self._decisions.set_start_available(True)
         self._pump.post(("refresh", None))
@@ -266,7 +279,7 @@ class ConsoleApp:
             from novaplan_core.planning.loop import EpisodeRunner
             from novaplan_core.sim.tasks import make_task
 
-            task = make_task(self._task_name, self._seed)
+            task = self._task_with_goal(make_task(self._task_name, self._seed))
             self._runner = EpisodeRunner(
                 self._world,
                 task,
@@ -285,6 +298,33 @@ class ConsoleApp:
             self._thread.start()
         if self._decisions is not None:
             self._decisions.set_start_available(False)
+
+    def _task_with_goal(self, task: Any) -> Any:
+        """``task``, or its scene with the goal box's text when that differs from the task's goal.
+
+        Raises:
+            GoalError: the offline planner cannot use the text or the camera does not see an object
+                it names (the goal box shows why).
+        """
+        goal = self._goal_box.value if self._goal_box is not None else self._goal
+        self._goal = goal or task.goal
+        if self._goal == task.goal:
+            return task
+        from novaplan_core.sim.tasks.goal_task import GoalTask, check_goal_in_scene
+
+        free = GoalTask(task, self._goal)
+        try:
+            plan = check_goal_in_scene(free, self._world, self._seed)
+        except GoalError as exc:
+            if self._goal_box is not None:
+                self._goal_box.show(f"**Goal refused:** {exc}")
+            self._status.set_note("Goal refused: see the Goal box; edit it and press Start episode.")
+            self._pump.post(("refresh", None))
+            raise
+        if self._goal_box is not None:
+            self._goal_box.show("Understood: " + "; ".join(s.description for s in plan.steps))
+            self._goal_box.set_editable(False)
+        return free
 
     def pause(self, paused: bool = True) -> None:
         """Hold the executing motion at its next tick (``paused``) or let it go on; a no-op between motions."""
@@ -343,6 +383,8 @@ class ConsoleApp:
             log.exception("episode failed")
             self._status.on_episode_end(f"Episode failed: {type(exc).__name__}: {exc}")
         finally:
+            if self._goal_box is not None:
+                self._goal_box.set_editable(True)
             self._pump.post(("episode_end", None))
 
     def _on_event(self, event: EpisodeEvent) -> None:
