@@ -7,8 +7,6 @@ answer is checked against the simulator's ground truth in metres and pixels.
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import socket
 import time
@@ -18,7 +16,7 @@ import numpy as np
 import pytest
 
 from app.sim_serve.serve import ServePorts, SimServe, check_ports_free
-from novaplan_core.backends.file_handoff import read_bundle, read_initial_observation
+from novaplan_core.backends.file_handoff import FileHandoffRobot
 from novaplan_core.backends.graspgen_zmq import GraspGenZMQClient
 from novaplan_core.backends.novaplan_flow import NovaPlanObjectFlowClient
 from novaplan_core.backends.novaplan_hand import NovaPlanHandFlowClient
@@ -28,7 +26,7 @@ from novaplan_core.errors import ConfigError
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.segmentation import colour_mask
 from novaplan_core.planning.imagination import video_prompt
-from novaplan_core.sim.serve.controller import EPISODE_DIR, EVALUATION, RESET_REQUEST
+from novaplan_core.robot.trajectory import JointTrajectory
 from tests.helpers import UI_CEILING_S, stacking_proposal, wait_for
 
 pytestmark = pytest.mark.slow
@@ -132,36 +130,30 @@ def test_graspgen_server_grasps_the_block_it_is_sent(served) -> None:
     assert float(np.median(dist)) < 0.03, f"median TCP distance to the block centre {np.median(dist) * 1000:.0f} mm"
 
 
-def test_controller_resets_executes_a_checked_trajectory_and_evaluates(served, tmp_path) -> None:
-    root = Path(served.urls["handoff"])
-    episode = root / EPISODE_DIR
-    episode.mkdir(parents=True, exist_ok=True)
-    (episode / RESET_REQUEST).write_text(json.dumps({"request_id": "reset-1", "task": "block_stacking", "seed": 4}))
-    wait_for(lambda: _ready(episode, "reset-1"), "the controller's reset READY", ceiling_s=UI_CEILING_S)
-    start = read_initial_observation(episode)
+def test_file_handoff_robot_resets_executes_the_checked_trajectory_and_reads_the_evaluation(served, tmp_path) -> None:
+    robot = FileHandoffRobot(served.urls["handoff"], tmp_path / "run", wait_s=UI_CEILING_S, poll_s=0.05)
+    start = robot.start_episode("block_stacking", 4)
+    world = served.services.world
     assert start.rgb.shape == (480, 640, 3) and float(np.median(start.depth[start.depth > 0])) > 0.3
-    evaluation = json.loads((episode / EVALUATION).read_text())
-    assert evaluation["request_id"] == "reset-1" and evaluation["steps_succeeded"] == 0
+    # The camera pose comes from the bundle (the cell's extrinsic calibration), not from a constant.
+    assert np.allclose(start.T_world_cam, world.scene.T_world_cam, atol=1e-9)
+    evaluation = robot.evaluation()
+    assert evaluation is not None and evaluation["steps_succeeded"] == 0 and evaluation["success"] is False
 
-    # A slow 0.2 rad turn of joint 1, written as the planner writes its checked trajectory.
+    # A slow 0.2 rad turn of joint 1, handed over as the loop hands over its checked trajectory.
     q0 = start.q
     times = np.linspace(0.0, 2.0, 41)
     q = q0 + np.outer(0.5 - 0.5 * np.cos(np.pi * times / 2.0), [0.2, 0, 0, 0, 0, 0, 0])
-    qd = np.gradient(q, times, axis=0)
-    buf = io.BytesIO()
-    np.savez(buf, times=times, q=q, qd=qd, gripper=np.full(41, 0.04), Ts_world_tcp=np.tile(np.eye(4), (41, 1, 1)))
-    traj_path = tmp_path / "trajectory.npz"
-    traj_path.write_bytes(buf.getvalue())
-    inbox = root / "step_001"
-    inbox.mkdir(parents=True, exist_ok=True)
-    request = {"status": "awaiting_external_execution", "step": 1, "observation_id": "step_001",
-               "request_id": "step-1", "joint_trajectory": str(traj_path),
-               "joint_trajectory_sha256": hashlib.sha256(buf.getvalue()).hexdigest(), "write_bundle_to": str(inbox)}
-    (inbox / "observation_request.json").write_text(json.dumps(request))
-    wait_for(lambda: _ready(inbox, "step-1"), "the controller's step READY", ceiling_s=UI_CEILING_S)
-    after = read_bundle(inbox)
+    traj = JointTrajectory(times=times, q=q, qd=np.gradient(q, times, axis=0), gripper=np.full(41, 0.04),
+                           Ts_world_tcp=np.tile(np.eye(4), (41, 1, 1)))
+    after = robot.execute(1, np.tile(np.eye(4), (3, 1, 1)), None, trajectory=traj)
     assert abs(float(after.q[0] - q0[0]) - 0.2) < 0.02, f"joint 1 moved {after.q[0] - q0[0]:.3f} rad, asked 0.2"
     assert np.abs(after.q[1:] - q0[1:]).max() < 0.02
+    assert robot.last_request is not None
+    request = json.loads(robot.last_request.request_path.read_text())
+    assert request["status"] == "observation_consumed" and request["joint_trajectory_sha256"]
+    evaluation = robot.evaluation()
+    assert evaluation is not None and evaluation["after_step"] == 1
 
 
 def test_controller_refuses_a_trajectory_whose_digest_does_not_match(served, tmp_path) -> None:

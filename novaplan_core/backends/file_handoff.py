@@ -67,6 +67,12 @@ ATOMICITY = (
     "Write every bundle file first. Write READY last and atomically (a temp file in the same directory, "
     'then rename it to READY), containing {"request_id": "<request_id of this request>"}.'
 )
+REQUEST_COPY = "observation_request.json"
+"""The request's copy in the inbox (``<root>/step_NNN/``), where a controller watching the handoff directory looks."""
+EPISODE_DIR = "episode"
+"""``<root>/episode/``: the reset request, the initial sample and a simulator's evaluation."""
+RESET_REQUEST = "reset_request.json"
+EVALUATION_FILE = "evaluation.json"
 DEFAULT_DEPTH_SCALE = 0.001
 _IDENTITY_TOL = 1e-6
 
@@ -132,6 +138,20 @@ def _write_npy_once(path: Path, array: np.ndarray) -> str:
     """Write ``array`` as .npy unless the file already holds the same bytes; the bytes' sha256 hex."""
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
+    data = buf.getvalue()
+    digest = hashlib.sha256(data).hexdigest()
+    if not (path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() == digest):
+        atomic_write_bytes(path, data)
+    return digest
+
+
+def _write_trajectory_once(path: Path, trajectory: Any) -> str:
+    """Write a ``JointTrajectory`` as ``.npz`` (times, q, qd, gripper, Ts_world_tcp) unless the file already
+    holds the same bytes; the bytes' sha256 hex."""
+    buf = io.BytesIO()
+    np.savez(buf, times=np.asarray(trajectory.times, dtype=np.float64), q=np.asarray(trajectory.q, dtype=np.float64),
+             qd=np.asarray(trajectory.qd, dtype=np.float64), gripper=np.asarray(trajectory.gripper, dtype=np.float64),
+             Ts_world_tcp=np.asarray(trajectory.Ts_world_tcp, dtype=np.float64))
     data = buf.getvalue()
     digest = hashlib.sha256(data).hexdigest()
     if not (path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() == digest):
@@ -232,6 +252,28 @@ def _read_depth(directory: Path, names: BundleNames, scale: float, shape: tuple[
     return depth.astype(np.float32)
 
 
+def parse_camera_pose(config: dict, source: str) -> np.ndarray | None:
+    """``T_world_camera`` (4, 4) from a bundle's config (the camera's extrinsic calibration), or None.
+
+    Raises:
+        BackendPayloadError: present but not a finite rigid transform.
+    """
+    raw = config.get("T_world_camera")
+    if raw is None:
+        return None
+    try:
+        T = np.asarray(raw, dtype=float)
+    except (TypeError, ValueError):
+        raise BackendPayloadError(f"{source}: T_world_camera is {raw!r}; expected a 4x4 list of numbers") from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise BackendPayloadError(f"{source}: T_world_camera has shape {T.shape}; expected a finite 4x4")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(R) - 1.0) > 1e-4 or np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
+        raise BackendPayloadError(f"{source}: T_world_camera is not a rigid transform (rotation not orthonormal "
+                                  "with det 1, or last row not [0, 0, 0, 1])")
+    return T
+
+
 def read_bundle(directory: Path, names: BundleNames = BUNDLE, *, T_world_cam: np.ndarray | None = None,
                 intrinsics: CameraIntrinsics | None = None) -> Observation:
     """Read one observation bundle into an ``Observation``.
@@ -274,7 +316,9 @@ def read_bundle(directory: Path, names: BundleNames = BUNDLE, *, T_world_cam: np
     gripper = _number(config, ("gripper_opening",), source) if "gripper_opening" in config else 0.0
     if gripper < 0:
         raise BackendPayloadError(f"{source}: gripper_opening is {gripper}; expected finite metres >= 0")
-    T = np.eye(4) if T_world_cam is None else np.asarray(T_world_cam, dtype=float)
+    T = parse_camera_pose(config, source)
+    if T is None:
+        T = np.eye(4) if T_world_cam is None else np.asarray(T_world_cam, dtype=float)
     return Observation(rgb=rgb, depth=depth, intrinsics=K, T_world_cam=T, q=q, gripper=gripper,
                        time_s=rgb_path.stat().st_mtime)
 
@@ -312,24 +356,30 @@ class FileHandoffRobot:
         self.T_world_cam = T
         self.intrinsics = intrinsics
         self.last_request: HandoffRequest | None = None
+        self.episode_request_id: str | None = None
 
-    def execute(self, step: int, relative_ee_transforms: np.ndarray, frame_indices: np.ndarray | None) -> Observation:
+    def execute(self, step: int, relative_ee_transforms: np.ndarray, frame_indices: np.ndarray | None,
+                trajectory: Any = None) -> Observation:
         """Hand one step's motion over and wait for the robot's observation.
 
         Args:
             step: 1-based step number (``step_NNN``).
             relative_ee_transforms: (T, 4, 4) camera-frame deltas, metres, entry 0 identity (§5).
             frame_indices: (T,) source video frame of each entry, or None.
+            trajectory: the safety-checked ``JointTrajectory`` of the step, or None: written to
+                ``execution_step/joint_trajectory.npz`` and named in the request (``joint_trajectory``,
+                ``joint_trajectory_sha256``), so a controller can execute exactly what was checked.
 
         Raises:
             ConfigError: transforms or frame indices not as documented.
             BackendPayloadError: a bundle that breaks the contract.
             BackendTimeout: no matching READY within ``wait_s``; the request stays pending.
         """
-        request = self.prepare(step, relative_ee_transforms, frame_indices)
+        request = self.prepare(step, relative_ee_transforms, frame_indices, trajectory)
         return self.wait_for_observation(request)
 
-    def prepare(self, step: int, relative_ee_transforms: np.ndarray, frame_indices: np.ndarray | None) -> HandoffRequest:
+    def prepare(self, step: int, relative_ee_transforms: np.ndarray, frame_indices: np.ndarray | None,
+                trajectory: Any = None) -> HandoffRequest:
         """Write the transforms and the request (or find the matching pending one)."""
         if int(step) != step or step < 0:
             raise ConfigError(f"file handoff step={step}; expected a non-negative integer")
@@ -349,6 +399,10 @@ class FileHandoffRobot:
                 raise ConfigError(f"step {step}: frame_indices has shape {idx.shape}, dtype {idx.dtype}; "
                                           f"expected ({len(rel)},) integers")
             _write_npy_once(exec_dir / "relative_ee_frame_indices.npy", idx.astype(np.int64))
+        traj_path, traj_digest = None, None
+        if trajectory is not None:
+            traj_path = exec_dir / "joint_trajectory.npz"
+            traj_digest = _write_trajectory_once(traj_path, trajectory)
         req_path = self.run_dir / obs_id / "observation_request.json"
         inbox = self.root_dir / obs_id
         inbox.mkdir(parents=True, exist_ok=True)
@@ -356,16 +410,22 @@ class FileHandoffRobot:
         if (isinstance(old, dict) and old.get("status") == STATUS_AWAITING and old.get("observation_id") == obs_id
                 and old.get("relative_ee_transforms") == str(tf_path)
                 and old.get("relative_ee_transforms_sha256") == digest
+                and old.get("joint_trajectory_sha256") == traj_digest
                 and isinstance(old.get("request_id"), str) and old["request_id"]):
             request_id, reused = old["request_id"], True
         else:
             request_id, reused = uuid.uuid4().hex, False
-            atomic_write_json(req_path, {
+            record = {
                 "status": STATUS_AWAITING, "step": int(step), "observation_id": obs_id, "request_id": request_id,
                 "relative_ee_transforms": str(tf_path), "relative_ee_transforms_sha256": digest,
                 "write_bundle_to": str(inbox), "required": list(REQUIRED_FILES), "optional": list(OPTIONAL_FILES),
                 "depth_requirement": DEPTH_REQUIREMENT, "atomicity": ATOMICITY, "requested_at": _utc_now(),
-            })
+            }
+            if traj_path is not None:  # beyond the contract: what the safety check saw, sample by sample
+                record.update(joint_trajectory=str(traj_path), joint_trajectory_sha256=traj_digest)
+            atomic_write_json(req_path, record)
+            # A copy in the inbox, where a controller watching only the handoff directory finds it.
+            atomic_write_json(inbox / REQUEST_COPY, record)
         self.last_request = HandoffRequest(int(step), obs_id, request_id, req_path, inbox, tf_path, digest, reused)
         return self.last_request
 
@@ -384,12 +444,55 @@ class FileHandoffRobot:
         record = record if isinstance(record, dict) else {}
         record.update(status=STATUS_CONSUMED, consumed_at=_utc_now())
         atomic_write_json(request.request_path, record)
+        copy = request.inbox_dir / REQUEST_COPY
+        if copy.is_file():
+            atomic_write_json(copy, record)
         return obs
 
     @staticmethod
     def _ready(request: HandoffRequest) -> bool:
         marker = _read_json(request.inbox_dir / "READY")
         return isinstance(marker, dict) and marker.get("request_id") == request.request_id
+
+    def start_episode(self, task: str, seed: int) -> Observation:
+        """Ask the controller to lay out ``task`` for ``seed`` and return its initial sample.
+
+        Writes ``<root>/episode/reset_request.json`` (``{"request_id", "task", "seed"}``) and waits,
+        up to ``wait_s``, for ``<root>/episode/READY`` naming that id; then reads the initial sample
+        from ``<root>/episode`` (``step_001/start.png``, ``start_depth.npy``, ``config.json``). A
+        simulated controller resets its world; a real cell's operator sets the scene up by hand.
+
+        Raises:
+            BackendTimeout: no matching READY within ``wait_s``.
+            BackendPayloadError: a sample that breaks the contract.
+        """
+        episode = self.root_dir / EPISODE_DIR
+        request_id = uuid.uuid4().hex
+        atomic_write_json(episode / RESET_REQUEST, {"request_id": request_id, "task": str(task), "seed": int(seed),
+                                                   "requested_at": _utc_now()})
+        self.episode_request_id = request_id
+        deadline = time.monotonic() + self.wait_s
+        while True:
+            marker = _read_json(episode / "READY")
+            if isinstance(marker, dict) and marker.get("request_id") == request_id:
+                break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise BackendTimeout(f"no READY with request_id {request_id} in {episode} within {self.wait_s:g} s: "
+                                     "is the controller running (novaplan sim serve --handoff-dir "
+                                     f"{self.root_dir})?")
+            time.sleep(min(self.poll_s, remaining))
+        return self.initial_observation(episode)
+
+    def evaluation(self) -> dict | None:
+        """The controller's ground-truth report for the current episode (``episode/evaluation.json``), if any.
+
+        Only a simulator writes one; it is reported beside the run summary and never decides anything.
+        """
+        record = _read_json(self.root_dir / EPISODE_DIR / EVALUATION_FILE)
+        if isinstance(record, dict) and record.get("request_id") == getattr(self, "episode_request_id", None):
+            return record
+        return None
 
     def initial_observation(self, sample_root: str | Path) -> Observation:
         """``read_initial_observation`` with this robot's camera pose and fallback intrinsics."""

@@ -30,8 +30,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -41,6 +39,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from novaplan_core.atomic import atomic_write_bytes
+from novaplan_core.backends.file_handoff import EPISODE_DIR, EVALUATION_FILE, REQUEST_COPY, RESET_REQUEST
 from novaplan_core.errors import ConfigError, NovaPlanError
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
@@ -48,27 +48,10 @@ from novaplan_core.robot.trajectory import JointTrajectory
 from novaplan_core.sim.tasks import make_task, world_for
 from novaplan_core.sim.world import SimWorld
 
-EPISODE_DIR = "episode"
-RESET_REQUEST = "reset_request.json"
-EVALUATION = "evaluation.json"
-REQUEST_NAME = "observation_request.json"
+EVALUATION = EVALUATION_FILE
+REQUEST_NAME = REQUEST_COPY
 POLL_S = 0.1
 """How often the controller looks for new requests, seconds."""
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same directory, fsynced, then renamed."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json(path: Path) -> Any:
@@ -193,7 +176,7 @@ class SimHandoffController:
         out = self.root / EPISODE_DIR
         self._write_bundle(out / "step_001", "start.png", "start_depth.npy")
         self._evaluate(step=0)
-        atomic_write(out / "READY", json.dumps({"request_id": reset["request_id"]}).encode())
+        atomic_write_bytes(out / "READY", json.dumps({"request_id": reset["request_id"]}).encode())
 
     def _step(self, inbox: Path, req: dict) -> None:
         ep = self.episode
@@ -209,23 +192,23 @@ class SimHandoffController:
             ep.arm.execute(traj, on_tick=tick, tick_every_s=0.05)
         self._write_bundle(inbox, "rgb.png", "depth.npy")
         self._evaluate(step=int(req.get("step", 0)))
-        atomic_write(inbox / "READY", json.dumps({"request_id": req["request_id"]}).encode())
+        atomic_write_bytes(inbox / "READY", json.dumps({"request_id": req["request_id"]}).encode())
 
     def _write_bundle(self, out: Path, rgb_name: str, depth_name: str) -> None:
         obs = self.observe() if self.observe is not None else self.episode.world.observe()
         ok, png = cv2.imencode(".png", cv2.cvtColor(obs.rgb, cv2.COLOR_RGB2BGR))
         if not ok:
             raise ConfigError("the simulated camera's frame could not be encoded as PNG")
-        atomic_write(out / rgb_name, png.tobytes())
+        atomic_write_bytes(out / rgb_name, png.tobytes())
         buf = io.BytesIO()
         np.save(buf, obs.depth.astype(np.float32), allow_pickle=False)
-        atomic_write(out / depth_name, buf.getvalue())
+        atomic_write_bytes(out / depth_name, buf.getvalue())
         K = obs.intrinsics
         config = {"intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy}, "depth_scale": 1.0,
                   "joint_positions": [float(v) for v in obs.q], "gripper_opening": float(obs.gripper),
                   "T_world_camera": np.asarray(obs.T_world_cam, dtype=float).tolist(),
                   "time_s": float(obs.time_s), "source": "simulated FR3 (novaplan sim serve)"}
-        atomic_write(out / "config.json", json.dumps(config).encode())
+        atomic_write_bytes(out / "config.json", json.dumps(config).encode())
 
     def _evaluate(self, step: int) -> None:
         ep = self.episode
@@ -234,4 +217,4 @@ class SimHandoffController:
                   "steps_total": int(ep.task.steps_total), "steps_succeeded": done,
                   "success": done >= int(ep.task.steps_total), "judged_at": time.time(),
                   "judge": "simulator ground truth (evaluation only)"}
-        atomic_write(self.root / EPISODE_DIR / EVALUATION, json.dumps(record).encode())
+        atomic_write_bytes(self.root / EPISODE_DIR / EVALUATION, json.dumps(record).encode())
