@@ -114,7 +114,12 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
                     break
                 # No candidate passed the rubric: do what an operator (and the auto supervisor) does.
                 regenerate.click()
-                expect(approve).to_be_disabled(timeout=UI_CEILING_MS)
+                # The answered panel folds (its buttons leave the page): wait on the session instead.
+                def taken(request: object = pending) -> bool:
+                    return app.session.pending is not request
+
+                wait_for(taken, "the regenerate answer to be taken", ceiling_s=UI_CEILING_S,
+                         status=lambda: app.status_text)
             q_before = _arm_q(app)
             blocks_before = _block_positions(app)
 
