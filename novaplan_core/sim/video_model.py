@@ -61,6 +61,7 @@ from novaplan_core.sim.flaws import (
     push_hand_out_of_frame,
 )
 from novaplan_core.sim.hand import FINGERTIP_IDS, HandState, add_hand_to_scene, hand_joints_local
+from novaplan_core.sim.hard_flaws import HARD_FLAWS, HardFlaw
 from novaplan_core.sim.imagined_motion import (
     TIP_RADIUS_M,
     Ctx,
@@ -261,6 +262,8 @@ class SimVideoModel:
         mujoco.mj_forward(self.world.model, d)
         q = SceneQuery(scene, d)
         ctx = Ctx(q, rng, num_frames, scale, None if label in RENDER_ONLY_FLAWS else label)
+        if label in HARD_FLAWS:  # the subtle modes are scripted for the block pick-and-place only
+            ctx.drop_flaw()
         if target_state is None:
             motion, obj, target = self._script(ctx, parsed)
             action = parsed.verb
@@ -425,7 +428,9 @@ class SimVideoModel:
 
         flaw = draw_flaw(rng, self.flaws)
         # The two modes added last change no motion: their rollouts draw exactly what a clean one does.
-        label_flaw, flaw = flaw, (None if flaw in RENDER_ONLY_FLAWS else flaw)
+        label_flaw, flaw = flaw, (None if flaw in RENDER_ONLY_FLAWS or flaw in HARD_FLAWS else flaw)
+        # a subtle mode draws from its own stream: the rest of the rollout is the clean one of this seed
+        hard = HardFlaw.draw(label_flaw, seed) if label_flaw in HARD_FLAWS else None
         moved = obj
         if flaw == "wrong_placement":
             ang = rng.uniform(0, 2 * np.pi)
@@ -447,6 +452,8 @@ class SimVideoModel:
                 flaw = label_flaw = None
         if flaw != "wrong_placement":
             p_goal = p_goal + np.array([*rng.normal(0.0, 0.003, 2), 0.0])
+        if hard is not None:
+            p_goal = hard.goal(p_goal)
 
         T = num_frames
         f = T / 41.0
@@ -541,6 +548,10 @@ class SimVideoModel:
                 g = g + 0.06 * to_cam / max(1e-9, float(np.linalg.norm(to_cam))) + np.array([0.0, 0.0, -0.02])
             grasp_pts[k], grips[k] = g, grip
 
+        fr = {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release}
+        if hard is not None:
+            obj_pos, grasp_pts, _ = hard.motion(obj_pos, grasp_pts, fr, scene.T_world_cam[:3, 3], BLOCK_SIZE / 2,
+                                                TIP_RADIUS_M * scale)
         hand_T = np.repeat(np.eye(4)[None], T, axis=0)
         for k in range(T):
             if visible[k]:
@@ -548,8 +559,12 @@ class SimVideoModel:
                                         (yaw_goal_eff - yaw0 if k > t_release and flaw != "no_motion" else 0.0))
                 hand_T[k] = self._hand_pose_for(grasp_pts[k], scale, hand_yaw)
         extra = _extra_rng(seed)
-        fr = {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release}
-        quats = np.array([quat_of(rot([0.0, 0.0, 1.0], obj_yaw[k] - yaw0) @ R0) for k in range(T)])
+        Rs = [rot([0.0, 0.0, 1.0], obj_yaw[k] - yaw0) @ R0 for k in range(T)]
+        if hard is not None and hard.name == "carried_tilt":
+            Rs = [hard.tilt(k, fr) @ R for k, R in enumerate(Rs)]
+            for k in range(T):
+                obj_pos[k, 2] += hard.lift_for(Rs[k], BLOCK_SIZE / 2)
+        quats = np.array([quat_of(R) for R in Rs])
         poses = np.concatenate([obj_pos, quats], axis=1)
         out_frames: list[int] = []
         if label_flaw == "hand_out_of_frame":
@@ -569,6 +584,9 @@ class SimVideoModel:
             mujoco.mj_camlight(self.world.model, d)
             frames[k], depth_true[k] = self._render(d, _extras(hands[k], scale, new_obj, k))
 
+        if hard is not None:
+            Kr = scaled_intrinsics(scene.intrinsics, *self.resolution)
+            hard.bend_depth(depth_true, obj_pos, BLOCK_SIZE / 2, scene.T_world_cam, Kr.fx, Kr.fy, Kr.cx, Kr.cy)
         est = self.depth_estimator.estimate(depth_true, rng)
         sidecar = {
             "action": "pick_place",
@@ -585,6 +603,7 @@ class SimVideoModel:
             "hand_scale": float(scale),
             "frames": {"reach_end": t_reach, "grasp_end": t_grasp, "place": t_place, "release_end": t_release},
             "hand_joints_world": [None if h is None else h.tolist() for h in hands],
+            "hard_flaw": None if hard is None else dict(hard.params),
         }
         sidecar.update(self._common_labels(
             object_name=body, target_name=None if target is None else f"block_{target}",
