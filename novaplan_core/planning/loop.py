@@ -377,7 +377,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                     proposal = self._recovery(step, obs, failed, attempts, proposal)
                 elif not pset.finished:
                     proposal = self._review_proposal(step, obs, structure, pset, history, remaining)
-                self.log.event("proposal", step, **proposal.record(), planner=getattr(self.planner, "name", "?"),
+                self.log.event("proposal", step, **proposal.record(), planner=self.planner.name,
                                constraint=constraint.to_text(), notes=list(pset.notes))
                 if pset.finished:
                     step -= 1

@@ -46,9 +46,8 @@ class CandidateStage(LoopBase):
     """``_imagine`` / ``_publish_candidates`` / ``_choose`` / ``_rescore`` of ``EpisodeRunner``."""
 
     def _refined(self, score: Score, rollout: Rollout, analysis: RolloutAnalysis | None, obs: Observation) -> Score:
-        """The planner's task-specific refinement of a rubric score (``OfflinePlanner.refine``), if it has one."""
-        refine = getattr(self.planner, "refine", None)
-        return refine(score, rollout, analysis, obs) if callable(refine) else score
+        """The planner's task-specific refinement of a rubric score (``Planner.refine``)."""
+        return self.planner.refine(score, rollout, analysis, obs)
 
     def _imagine(self, step: int, obs: Observation, proposal: Proposal, first_seed: int, count: int | None = None,
                  first_id: int = 0) -> _Candidates:
@@ -95,7 +94,7 @@ class CandidateStage(LoopBase):
         ids = [r.rollout_id for r in cands.rollouts]
         grid = grid_image(flows, [r.frames[-1] for r in cands.rollouts], ids)
         geometric = None
-        if rank and getattr(self.planner, "name", "offline") != "offline":  # the VLM ranks from the grid image
+        if rank and self.planner.ranks_candidates:  # the VLM ranks from the grid image
             geometric = [s.__dict__ for s in cands.scores]
             cands.scores = self.planner.rank(grid, [
                 RankCandidate(r.rollout_id, proposal, r, a, obs) for r, a in zip(cands.rollouts, cands.analyses)])
@@ -107,7 +106,7 @@ class CandidateStage(LoopBase):
         self.log.write_json(sd / "sidecar_truth.json", [r.sidecar for r in cands.rollouts])
         scores = [s.__dict__ for s in cands.scores]
         self._emit("rollouts_scored", step, {"scores": scores, "proposal": proposal.record(),
-                                             "ranked_by": getattr(self.planner, "name", "offline"),
+                                             "ranked_by": self.planner.name,
                                              "geometric_scores": geometric},
                    grid_image=shown, flow_images=flows, scores=cands.scores, proposal=proposal)
         return grid
@@ -171,7 +170,7 @@ class CandidateStage(LoopBase):
             cands.analyses[k] = analyze_rollout(r, obs, self.cfg)
         except NovaPlanError as exc:
             err = str(exc)
-        if getattr(self.planner, "name", "offline") != "offline":
+        if self.planner.ranks_candidates:
             a = cands.analyses[k]
             tile = grid_image([a.flow_image if a is not None else r.frames[0]], [r.frames[-1]], [r.rollout_id])
             new = self.planner.rank(tile, [RankCandidate(0, proposal, r, a, obs, error=err)])[0]

@@ -115,7 +115,7 @@ class GroundingStage(LoopBase):
         # by the step's name ("purple U-shaped part", not the colour blob's "purple block"): grasping
         # knows a kit part by its name
         target = dataclasses.replace(target, name=proposal.track_object)
-        support, seat = _support(obs, blocks, proposal.target_object, getattr(self.planner, "receptacles", None))
+        support, seat = _support(obs, blocks, proposal.target_object, self.planner.receptacles)
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta, self.cfg.switch.min_rotation_points)
         hand: HandFlowResult | None = None
@@ -184,7 +184,7 @@ class GroundingStage(LoopBase):
         choice = choose_grasp(obs, target, self.cfg, self.kin, x_ref=x_ref, contact_points=contact,
                               seed=chosen.seed, proposer=self.grasp_proposer)
         choice = self._review_grasp(step, choice, x_ref, contact)
-        part_seat = _part_seat(obs, proposal, getattr(self.planner, "assembly", None))
+        part_seat = _part_seat(obs, proposal, self.planner.assembly)
         if use is not None:
             grounded = ground_hand_flow(analysis, use, obs, target, self.cfg, choice.grasp, record,
                                         T_world_park=park, support=support, seat=seat, part_seat=part_seat)

@@ -133,10 +133,16 @@ class Planner(Protocol):
     ranks_candidates: bool
     """True: the loop's candidates are ranked by ``rank`` over the grid image (a VLM); False: by the
     geometric rubric (``planning.scorer``), then ``refine``."""
-    receptacles: ReceptacleMap | None
-    """The receptacles' poses from their last clear views, for seating a block in one a block now covers."""
-    assembly: AssemblyPlan | None
-    """The FMB assembly steps and the parts' places, when the planner reads the goal as an assembly."""
+
+    @property
+    def receptacles(self) -> ReceptacleMap | None:
+        """The receptacles' poses from their last clear views, for seating a block in one a block now covers."""
+        ...
+
+    @property
+    def assembly(self) -> AssemblyPlan | None:
+        """The FMB assembly steps and the parts' places, when the planner reads the goal as an assembly."""
+        ...
 
     def structure(self, obs: Observation, history: Sequence[Proposal] = ()) -> TaskStructure:
         """Task decomposition, coupling and horizon (greedy h = 1 or strategic h = N)."""
