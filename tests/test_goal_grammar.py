@@ -138,6 +138,8 @@ def test_mixed_goals_are_understood_but_planned_one_kind_at_a_time():
     p = parse_goal("open the green drawer, then put the red block on the blue block")
     with pytest.raises(GoalError, match="one kind of goal at a time"):
         offline_branch(p)
+    with pytest.raises(GoalError, match="mix drawer, receptacle"):  # no hidden block: not a search
+        offline_branch(parse_goal("open the green drawer, then put the blue block into the white cup"))
     with pytest.raises(GoalError, match="does not plan push steps offline"):
         offline_branch(parse_goal("push the red block left"))
 
@@ -286,3 +288,27 @@ def test_a_free_two_step_goal_runs_to_success_on_the_stacking_scene(tmp_path):
     assert res.error is None and res.success and res.steps_completed == 2
     assert is_on(world, "green", "red") and is_on(world, "yellow", "green")  # simulator ground truth
     assert not is_on(world, "blue", "red")
+
+
+def test_console_goal_box_refuses_then_starts_the_edited_goal(tmp_path):
+    import socket
+
+    from app.console import ConsoleApp
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    app = ConsoleApp(host="127.0.0.1", port=port, task_name="block_stacking", seed=0, runs_root=tmp_path,
+                     realtime_factor=0.0, goal="put the cyan block on the red block")
+    try:
+        app.start()  # autostart: the goal is refused before anything moves, the console stays up
+        box = app._goal_box
+        assert box is not None and app.runner is None and not app.episode_running
+        assert "Goal refused" in box.note.content and "does not see the cyan block" in box.note.content
+        assert not box.text.disabled
+        box.text.value = "put the yellow block on the blue block"  # type: ignore[misc]  # viser's setter
+        app.start_episode()
+        assert app.runner is not None and app.runner.task.goal == "put the yellow block on the blue block"
+        assert box.text.disabled and "Understood: put the yellow block on the blue block" in box.note.content
+    finally:
+        app.stop()

@@ -833,8 +833,9 @@ def offline_branch(plan: GoalPlan) -> str:
         GoalError: the steps need more than one branch, or one the offline planner lacks.
     """
     fams = step_families(plan)
-    if fams == {"drawer", "receptacle"} and sum(s.verb != "open" for s in plan.steps) == 1:
-        return "drawer"  # open drawers to find a block, then put it away
+    if fams == {"drawer", "receptacle"} and plan.searched is not None and \
+            [s.obj for s in plan.steps if s.verb != "open"] == [plan.searched]:
+        return "drawer"  # open drawers to find the hidden block, then put it away
     if len(fams) == 1 and next(iter(fams)) in OFFLINE_BRANCHES:
         return next(iter(fams))
     lacking = sorted(fams - set(OFFLINE_BRANCHES))
