@@ -28,7 +28,7 @@ from novaplan_core.supervisor import Decision, DecisionRequest
 from novaplan_core.types import Observation
 
 PENDING_ORDER = -5.0
-"""A pending folder's order in these tests (the console uses the Decision folder's + 0.5)."""
+"""A pending folder's order in these tests (the console uses the status line's + 0.6)."""
 
 
 @dataclass

@@ -75,7 +75,7 @@ class DecisionPanel:
         self.status = gui.add_markdown("**Not started**")
         self.control_order = self.status.order + 0.7
         """viser order for the per-client "Control" folder, just below the status."""
-        with gui.add_folder("Decision") as folder:
+        with gui.add_folder("Decision"):
             self.abort = gui.add_button("Abort", disabled=True, color="orange",
                                         hint="Answer the pending decision with abort: the episode ends.")
             self.auto_approve = gui.add_checkbox(
@@ -87,8 +87,9 @@ class DecisionPanel:
             self.pause = gui.add_button("Pause motion", icon=viser.Icon.PLAYER_PAUSE,
                                         hint="Hold the arm where it is (the motion resumes where it stopped).")
             self.start = gui.add_button("Start episode", disabled=True, visible=False)
-        self.pending_order = float(folder.order) + 0.5
-        """viser order of a pending decision's folder: right under this one, in view without scrolling."""
+        self.pending_order = self.status.order + 0.6
+        """viser order of a pending decision's folder: right under the status line (above Control, Goal and
+        this folder), so that it is in view without scrolling."""
         self.abort.on_click(self._abort_clicked)
         self.pause.on_click(self._pause_clicked)
         self.auto_approve.on_update(lambda event: self._auto_changed(event, on_auto_approve))

@@ -14,7 +14,7 @@ button says which of the two a click will send. Panels without editable fields s
 
 **Where the pending decision is.** Each panel's folder holds a state line and a body. While
 its decision is pending the body is open and the folder moves to the top of the side panel
-(``pending_order``, just under the Decision folder), so it is in view without scrolling; the
+(``pending_order``, right under the status line), so it is in view without scrolling; the
 other panels fold to their state line ("Step 2: approved ..."). A new step (an ``observation``
 event) resets every panel to "Nothing for step N yet" instead of leaving the last step's
 content; a panel that shows events of its own (the verification images, the grasp legend)

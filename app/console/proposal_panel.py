@@ -81,7 +81,7 @@ class ProposalPanel(KindPanel):
         super().__init__("review_proposal", submit, gate)
         self._baseline: dict[str, str] = {}
         gui = server.gui
-        # The fields and the buttons first (in view under the Decision folder), the context below them.
+        # The fields and the buttons first (in view under the status line), the context below them.
         with self.panel_folder(gui, "Proposal"):
             self.action = gui.add_text("Proposal action", "", multiline=True, disabled=True)
             self.track = gui.add_text("Track object", "", disabled=True)

@@ -102,7 +102,7 @@ class RecoveryPanel(KindPanel):
                                     hint="Pixel row of the star; or click the object in the 3D view.")
             self.mode = gui.add_dropdown("Recovery mode", MODES, initial_value="non_prehensile", disabled=True)
             self.finger = gui.add_dropdown("Contact finger", FINGERS, initial_value="index", disabled=True)
-            # The buttons before the long fields, so that they are in view under the Decision folder.
+            # The buttons before the long fields, so that they are in view under the status line.
             self.approve = self.approve_button(gui, "Approve recovery",
                                                lambda: Decision("approve", note="console: approve recovery"),
                                                color="green")

@@ -246,7 +246,7 @@ class ConsoleApp:
             RecoveryPanel(server, submit=submit, gate=gate, control=control),
         ]
         self._panels = {p.kind: p for p in panels}
-        for panel in panels:  # the pending decision's folder moves up under the Decision folder
+        for panel in panels:  # the pending decision's folder moves up under the status line
             panel.pending_order = self._decisions.pending_order
         self._replay = ReplayPanel(server, self._runs_root, self._world.model)
         add_layer_controls(server, self._scene)
