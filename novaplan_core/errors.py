@@ -38,7 +38,15 @@ class IKError(NovaPlanError):
 
 
 class UnsafeTrajectory(NovaPlanError):
-    """A trajectory failed a safety check and must not reach the robot."""
+    """A trajectory failed a safety check and must not reach the robot.
+
+    ``violations``: the safety check's typed records (``robot.safety.Violation``: sample index,
+    joint, value, limit), empty when raised elsewhere.
+    """
+
+    def __init__(self, message: str, *, violations: tuple = ()) -> None:
+        super().__init__(message)
+        self.violations = tuple(violations)
 
 
 class EpisodeAborted(NovaPlanError):

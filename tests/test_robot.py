@@ -324,7 +324,10 @@ def test_safety_flags_joint_and_velocity_limits(scene, kin, data):
     qd[5, 0] = 3.0
     fast = JointTrajectory(times=fast.times, q=fast.q, qd=qd, gripper=fast.gripper, Ts_world_tcp=fast.Ts_world_tcp)
     rep = check_trajectory(scene, kin, fast, CFG, base_data=data)
-    assert rep.violations == ("t=0.050s: fr3_joint1 |qd|=3.000 rad/s exceeds limit 2.62 rad/s",)
+    assert rep.violations[0] == "t=0.050s: fr3_joint1 |qd|=3.000 rad/s exceeds limit 2.62 rad/s"
+    # the spike also breaks the positions' integral and the acceleration limit, at the same joint only
+    assert {v.kind for v in rep.details} == {"velocity", "qd_consistency", "acceleration", "jerk"}
+    assert {v.joint for v in rep.details} == {"fr3_joint1"}
 
 
 def test_held_block_may_stay_as_deep_as_it_rests_but_not_be_pushed_deeper(scene, kin, data):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import mujoco
 import numpy as np
 
 from novaplan_core.atomic import atomic_save_npy, atomic_save_npz, atomic_write_bytes
@@ -31,13 +30,14 @@ from novaplan_core.planning.assembly_plan import AssemblyPlan
 from novaplan_core.planning.grasp_choice import GraspChoice, choose_grasp, operator_grasp
 from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
 from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
-from novaplan_core.planning.loop_base import LoopBase, scene_body
+from novaplan_core.planning.loop_base import LoopBase
 from novaplan_core.planning.outputs import write_execution_step
 from novaplan_core.planning.part_seating import PartPlace
 from novaplan_core.planning.poke_grounding import ground_poke
 from novaplan_core.planning.switching import flow_switch_record, object_flow_evaluation
 from novaplan_core.recording_artifacts import write_grounding
-from novaplan_core.robot.safety import CarriedObject, SafetyReport, check_trajectory
+from novaplan_core.robot.collision_model import CollisionModel, PerceivedCollisionModel, RobotGeometry
+from novaplan_core.robot.safety import SafetyReport, check_motion
 from novaplan_core.robot.trajectory import JointTrajectory, plan_joint_trajectory
 from novaplan_core.robot_model.fr3 import HOME_QPOS
 from novaplan_core.supervisor import Decision
@@ -116,6 +116,7 @@ class GroundingStage(LoopBase):
         # knows a kit part by its name
         target = dataclasses.replace(target, name=proposal.track_object)
         support, seat = _support(obs, blocks, proposal.target_object, self.planner.receptacles)
+        self._safety_perception = (obs, target, support, seat)  # what the motion's collision world is built from
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta, self.cfg.switch.min_rotation_points)
         hand: HandFlowResult | None = None
@@ -253,26 +254,8 @@ class GroundingStage(LoopBase):
                 errors.append(e)
         else:
             raise errors[0]  # the straight plan's reason
-        ignore = [scene_body(proposal.track_object)]
-        if proposal.target_object:
-            ignore.append(scene_body(proposal.target_object))
-        base = self.world.copy_data()
-        # The safety layer knows the cell (as a real one has a model of it): the held block
-        # is checked at its pose relative to the grasp.
-        body = ignore[0]
-        carried = None
-        if proposal.mode != "non_prehensile" and body in self.world.scene.free_qpos_adr:
-            adr = self.world.scene.free_qpos_adr[body]
-            T_world_obj = np.eye(4)
-            T_world_obj[:3, 3] = base.qpos[adr:adr + 3]
-            rot = np.zeros(9)
-            mujoco.mju_quat2Mat(rot, base.qpos[adr + 3:adr + 7])
-            T_world_obj[:3, :3] = rot.reshape(3, 3)
-            carried = CarriedObject(body=body, T_tcp_obj=np.linalg.inv(grounded.grasp.T_world_tcp) @ T_world_obj,
-                                    support=ignore[1] if len(ignore) > 1 else None)
-        # An articulated object (a drawer) is not carried: its joint guides it and the gripper may touch it.
-        report = check_trajectory(self.world.scene, self.kin, traj, self.cfg.motion, ignore_bodies=ignore,
-                                  base_data=base, carried=carried)
+        report = check_motion(self.kin, traj, self.cfg.motion, self.cfg.safety,
+                              self._collision_model(obs, proposal, grounded))
         sd = self.log.step_dir(step)
         atomic_save_npz(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
                  Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
@@ -281,6 +264,25 @@ class GroundingStage(LoopBase):
                    {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
                    traj=traj, safety=report)
         return traj, report
+
+    def _collision_model(self, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> CollisionModel:
+        """The safety check's world, from perception only: the static cell (config), the observation's
+        points without the grasped object, the support's points apart, and the grasped object's points
+        carried with the grasp (not for a push, nor for a drawer, which its slide guides)."""
+        seen = getattr(self, "_safety_perception", None)
+        if seen is None or seen[0] is not obs:
+            raise PerceptionError("the motion's collision world needs the grounding's perception of this observation")
+        _, target, support, seat = seen
+        if getattr(self, "_robot_geometry", None) is None:
+            self._robot_geometry = RobotGeometry(self.world.scene.model)  # the robot's own model, not the cell's
+        pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, stride=self.cfg.safety.cloud_stride_px)
+        support_pts = seat.points if seat is not None else (support.points if support is not None else None)
+        carried = proposal.mode != "non_prehensile" and "drawer" not in proposal.track_object.lower().split()
+        return PerceivedCollisionModel.from_observation(
+            self._robot_geometry, self.cfg.safety, transform_points(obs.T_world_cam, pts_cam), obs.q, obs.gripper,
+            grasped_points=target.points, support_points=support_pts,
+            T_world_tcp_grasp=grounded.grasp.T_world_tcp if carried else None,
+        )
 
     def _write_selected(self, step: int, rollout: Rollout, analysis: RolloutAnalysis) -> None:
         """NovaPlan's ``step_NNN/selected_rollout/``: the executed rollout's video, end frame and depth."""

@@ -1,13 +1,21 @@
-"""Pre-execution safety checks of a :class:`JointTrajectory` against the FR3 and the scene.
+"""Pre-execution safety check of a :class:`JointTrajectory`: every sample, and the motion between them.
 
-Checked per sample: joint limits (1e-6 rad slack), joint speed limits, TCP inside the
-workspace box of ``MotionConfig`` (world = robot base frame, metres). Checked every
-``COLLISION_STRIDE``-th sample (and the last): contacts between the robot (links 1-7,
-gripper, fingers) and the table or any object body not in ``ignore_bodies``, plus the
-smallest robot-to-environment distance. The collision pass sets the arm and finger
-joints in a scratch ``MjData`` whose remaining state (object poses) is copied from
-``base_data``; objects do not move with the arm there, which is why the caller ignores
-the grasped object and the surface it is placed on.
+Checked (``check_motion``), each violation a :class:`Violation` naming the sample, the joint (if
+any), the value and the limit:
+
+1. **Well-formed**: the arrays have their shapes; every value of ``times``, ``q``, ``qd``,
+   ``gripper`` and ``Ts_world_tcp`` is finite; times strictly increase; the gripper stays in
+   [0, GRIPPER_MAX]. A trajectory that fails here gets no further check (FK of NaN is meaningless).
+2. **Joint limits** (1e-6 rad slack) and **speed limits** on ``qd`` at every sample.
+3. **Steps**: |q_k+1 - q_k| <= v_max dt per joint (the speed the positions imply), and the velocity
+   array integrates to the positions: |dq - dt (qd_k + qd_k+1) / 2| <= ``qd_consistency_rad``
+   (a position jump with qd left as it was is refused here).
+4. **Acceleration and jerk** by finite differences of ``qd`` against the FR3's limits
+   (``SafetyConfig``, rad/s^2 and rad/s^3).
+5. **TCP poses**: ``Ts_world_tcp`` equals FK(q) within ``tcp_pose_tolerance_m``, and FK(q) stays in
+   the workspace box of ``MotionConfig`` (world = robot base frame, metres).
+6. **Collisions**: a :class:`CollisionModel` (``robot/collision_model.py``) at every sample, with
+   the motion between samples certified; held-object poses come from FK of ``q``.
 """
 
 from __future__ import annotations
@@ -18,123 +26,239 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from novaplan_core.config import MotionConfig
-from novaplan_core.errors import ConfigError, UnsafeTrajectory
-from novaplan_core.robot.kinematics import LINK_NAMES, Fr3Kinematics
-from novaplan_core.robot.trajectory import JointTrajectory
-from novaplan_core.robot_model.fr3 import ARM_JOINTS
-from novaplan_core.sim.scene import SceneModel
+from novaplan_core.config import MotionConfig, SafetyConfig
+from novaplan_core.errors import UnsafeTrajectory
+from novaplan_core.robot.collision_model import (
+    ROBOT_BODIES,
+    CarriedObject,
+    CollisionModel,
+    MjScene,
+    MjSceneCollisionModel,
+)
+from novaplan_core.robot.kinematics import Fr3Kinematics
+from novaplan_core.robot.trajectory import GRIPPER_MAX, JointTrajectory
 
 LIMIT_SLACK_RAD = 1e-6
 """Tolerance on joint position limits, rad."""
 VELOCITY_SLACK = 1e-6
-"""Relative tolerance on the joint speed limits."""
-COLLISION_STRIDE = 10
-"""Every this many samples get a collision check (the last sample always does)."""
-CLEARANCE_MAX_M = 0.5
-"""Distances above this are not resolved; min_clearance_m saturates here, metres."""
-ROBOT_BODIES: tuple[str, ...] = LINK_NAMES + ("gripper", "finger_left_body", "finger_right_body")
-"""Bodies whose geoms count as the robot."""
-MAX_MESSAGES_PER_KIND = 1
-"""Violations of one kind (joint/axis/contact pair) are reported once, with a count."""
+"""Relative tolerance on the joint speed, acceleration and jerk limits."""
+JOINT_NAMES: tuple[str, ...] = tuple(f"fr3_joint{i}" for i in range(1, 8))
+"""Joint names, base to flange (what a violation names)."""
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One reason a trajectory is refused."""
+
+    kind: str
+    """``shape``, ``non_finite``, ``time``, ``gripper``, ``position_limit``, ``velocity``, ``step``,
+    ``qd_consistency``, ``acceleration``, ``jerk``, ``tcp_pose``, ``workspace``, ``collision``."""
+    sample: int
+    """Index of the (first) offending sample; -1 for the whole trajectory."""
+    time_s: float
+    """Its time, s (NaN if the time itself is not finite)."""
+    joint: str | None
+    """Joint name, axis (``x``/``y``/``z``), array name or colliding part; None if not applicable."""
+    value: float
+    """The offending value (rad, rad/s, rad/s^2, rad/s^3, m, s), NaN/inf as found."""
+    limit: float
+    """The limit it breaks (same unit)."""
+    message: str
+    """Human-readable, names the sample time, the value and the limit."""
 
 
 @dataclass(frozen=True)
 class SafetyReport:
-    """Result of :func:`check_trajectory`.
+    """Result of :func:`check_motion`.
 
     Attributes:
         ok: no violation found.
-        violations: human-readable messages naming the sample time and the value/limit.
-        checked_samples: trajectory samples checked for limits and workspace.
-        min_clearance_m: smallest robot-to-environment distance over the collision-checked
-            samples, metres (negative = penetration; capped at 0.5).
+        violations: one message per violation kind (joint/axis/contact pair), with a count of
+            the further samples of that kind.
+        checked_samples: trajectory samples checked.
+        min_clearance_m: smallest robot-to-world margin over the samples, metres (negative =
+            penetration; saturates); NaN if no collision check ran.
+        details: the violations as typed records (first sample of each kind).
     """
 
     ok: bool
     violations: tuple[str, ...]
     checked_samples: int
     min_clearance_m: float
+    details: tuple[Violation, ...] = ()
 
 
 class _Collector:
-    """Keeps the first message per violation key and counts the rest."""
+    """Keeps the first violation per key and counts the rest."""
 
     def __init__(self) -> None:
-        self.first: dict[str, str] = {}
+        self.first: dict[str, Violation] = {}
         self.count: dict[str, int] = {}
 
-    def add(self, key: str, message: str) -> None:
+    def add(self, key: str, v: Violation) -> None:
         if key not in self.first:
-            self.first[key] = message
+            self.first[key] = v
             self.count[key] = 0
         self.count[key] += 1
 
     def messages(self) -> tuple[str, ...]:
         out = []
-        for key, msg in self.first.items():
+        for key, v in self.first.items():
             extra = self.count[key] - 1
-            out.append(msg + (f" (and {extra} more sample(s))" if extra else ""))
+            out.append(v.message + (f" (and {extra} more sample(s))" if extra else ""))
         return tuple(out)
 
-
-def _body_ids(model: mujoco.MjModel, names: Sequence[str], *, required: bool) -> set[int]:
-    ids = set()
-    for n in names:
-        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
-        if b < 0:
-            if required:
-                raise ConfigError(f"body {n!r} not in the scene model")
-            continue
-        ids.add(b)
-    return ids
+    def report(self, n: int, min_clear: float) -> SafetyReport:
+        msgs = self.messages()
+        return SafetyReport(ok=not msgs, violations=msgs, checked_samples=n, min_clearance_m=min_clear,
+                            details=tuple(self.first.values()))
 
 
-def _environment_geoms(model: mujoco.MjModel, robot: set[int], ignored: set[int]) -> list[int]:
-    """Collidable geoms of the table (world body) and of every non-robot, non-ignored body."""
-    static_robot = _body_ids(model, ("base", "fr3_link0"), required=False)
-    out = []
-    for g in range(model.ngeom):
-        b = int(model.geom_bodyid[g])
-        if b in robot or b in ignored or b in static_robot:
-            continue
-        if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
-            continue  # visual only (the floor is far below the table anyway)
-        out.append(g)
-    return out
+def _t(times: np.ndarray, k: int) -> float:
+    return float(times[k]) if 0 <= k < len(times) else float("nan")
 
 
-@dataclass(frozen=True)
-class CarriedObject:
-    """An object held in the gripper while the jaws are closed; checked as part of the robot."""
+def _well_formed(traj: JointTrajectory, out: _Collector) -> bool:
+    """Shapes, finiteness, time order, gripper range; False if the rest cannot be checked."""
+    arrays = {"times": np.asarray(traj.times), "q": np.asarray(traj.q), "qd": np.asarray(traj.qd),
+              "gripper": np.asarray(traj.gripper), "Ts_world_tcp": np.asarray(traj.Ts_world_tcp)}
+    n = arrays["times"].shape[0] if arrays["times"].ndim == 1 else -1
+    expected = {"times": (n,), "q": (n, 7), "qd": (n, 7), "gripper": (n,), "Ts_world_tcp": (n, 4, 4)}
+    for name, a in arrays.items():
+        if n < 2 or a.shape != expected[name]:
+            out.add(f"shape-{name}", Violation("shape", -1, float("nan"), name, float(a.size), float(n),
+                                               f"{name} has shape {a.shape}; expected {expected[name]} with N >= 2"))
+    if out.first:
+        return False
+    times = arrays["times"]
+    for name, a in arrays.items():
+        flat = a.reshape(n, -1)
+        bad = np.argwhere(~np.isfinite(flat))
+        if len(bad):
+            k, c = (int(x) for x in bad[0])
+            label = JOINT_NAMES[c] if name in ("q", "qd") else (f"element {c}" if flat.shape[1] > 1 else None)
+            val = float(flat[k, c])
+            out.add(f"nonfinite-{name}", Violation(
+                "non_finite", k, _t(times, k) if name != "times" else float("nan"), label or name, val, float("inf"),
+                f"sample {k}: {name}{'[' + label + ']' if label else ''} = {val} is not finite "
+                f"({len(bad)} non-finite value(s) in {name})"))
+    finite_t = np.isfinite(times)
+    dt = np.diff(times)
+    bad_t = np.flatnonzero(~(dt > 0.0) & finite_t[1:] & finite_t[:-1])
+    if len(bad_t):
+        k = int(bad_t[0]) + 1
+        out.add("time", Violation("time", k, float(times[k]), "times", float(times[k]), float(times[k - 1]),
+                                  f"sample {k}: t={times[k]:.6f}s does not follow t={times[k - 1]:.6f}s "
+                                  f"(times must strictly increase; {len(bad_t)} such sample(s))"))
+    g = arrays["gripper"]
+    bad_g = np.flatnonzero(np.isfinite(g) & ((g < -1e-9) | (g > GRIPPER_MAX + 1e-9)))
+    if len(bad_g):
+        k = int(bad_g[0])
+        out.add("gripper", Violation("gripper", k, _t(times, k), "gripper", float(g[k]), GRIPPER_MAX,
+                                     f"t={times[k]:.3f}s (sample {k}): gripper {g[k]:.4f} m outside [0, {GRIPPER_MAX}] m"))
+    return not out.first
 
-    body: str
-    """Body name of the object (a free body)."""
-    T_tcp_obj: np.ndarray
-    """(4, 4) object pose in the TCP frame while held."""
-    tolerance_m: float = 0.001
-    """Penetration of the carried object up to this is accepted (resting contact), metres."""
-    support: str | None = None
-    """Body the object is set down on: contact with it is the goal, so only deep penetration counts."""
-    support_tolerance_m: float = 0.008
-    """Penetration into the support accepted while setting down (perception error), metres."""
+
+def check_motion(
+    kin: Fr3Kinematics, traj: JointTrajectory, motion: MotionConfig, safety: SafetyConfig,
+    collision: CollisionModel | None, *, collide_when_refused: bool = True,
+) -> SafetyReport:
+    """Check a trajectory before it reaches the robot (see the module docstring for what).
+
+    Args:
+        kin: FR3 kinematics (TCP poses are recomputed from ``traj.q``).
+        traj: the trajectory; its arrays are validated here whatever its constructor checked.
+        motion: workspace_min / workspace_max (m, world frame).
+        safety: acceleration / jerk limits and tolerances.
+        collision: the world to collide with; None skips the collision check (say so to the user).
+        collide_when_refused: run the collision check even when another check already refused the
+            trajectory (a full report); False saves that time (fuzzing).
+
+    Returns:
+        The report; :func:`require_safe` turns it into an exception.
+    """
+    out = _Collector()
+    if not _well_formed(traj, out):
+        return out.report(int(np.asarray(traj.times).reshape(-1).shape[0]), float("nan"))
+    times, Q, QD = traj.times, traj.q, traj.qd
+    n = len(times)
+    lo, hi = kin.lower - LIMIT_SLACK_RAD, kin.upper + LIMIT_SLACK_RAD
+    vlim = kin.velocity_limits
+    for k in range(n):
+        t, q, qd = float(times[k]), Q[k], QD[k]
+        for j in np.flatnonzero((q < lo) | (q > hi)):
+            side, lim = ("below lower", kin.lower[j]) if q[j] < lo[j] else ("above upper", kin.upper[j])
+            out.add(f"q{j}", Violation("position_limit", k, t, JOINT_NAMES[j], float(q[j]), float(lim),
+                                       f"t={t:.3f}s: {JOINT_NAMES[j]} q={q[j]:.4f} rad {side} limit {lim:.4f} rad"))
+        for j in np.flatnonzero(np.abs(qd) > vlim * (1.0 + VELOCITY_SLACK)):
+            out.add(f"qd{j}", Violation("velocity", k, t, JOINT_NAMES[j], float(qd[j]), float(vlim[j]),
+                                        f"t={t:.3f}s: {JOINT_NAMES[j]} |qd|={abs(qd[j]):.3f} rad/s exceeds "
+                                        f"limit {vlim[j]:.2f} rad/s"))
+    dt = np.diff(times)[:, None]
+    dQ = np.diff(Q, axis=0)
+    _per_interval(out, "step", np.abs(dQ), vlim * dt * (1.0 + VELOCITY_SLACK), times,
+                  lambda k, j, v, lim: f"t={times[k]:.3f}s (sample {k}->{k + 1}): {JOINT_NAMES[j]} moves {v:.4f} rad "
+                                       f"in {dt[k, 0] * 1e3:.1f} ms ({v / dt[k, 0]:.2f} rad/s); limit "
+                                       f"{vlim[j]:.2f} rad/s ({lim:.4f} rad)")
+    resid = np.abs(dQ - 0.5 * dt * (QD[1:] + QD[:-1]))
+    tol = np.full_like(resid, safety.qd_consistency_rad)
+    _per_interval(out, "qd_consistency", resid, tol, times,
+                  lambda k, j, v, lim: f"t={times[k]:.3f}s (sample {k}->{k + 1}): {JOINT_NAMES[j]} moves "
+                                       f"{dQ[k, j]:.4f} rad but its qd integrates to "
+                                       f"{0.5 * dt[k, 0] * (QD[k, j] + QD[k + 1, j]):.4f} rad "
+                                       f"(mismatch {v:.4f} rad; allowed {lim:.4f} rad)")
+    acc = np.diff(QD, axis=0) / dt
+    amax = np.asarray(safety.joint_acceleration_limits, float)
+    _per_interval(out, "acceleration", np.abs(acc), np.broadcast_to(amax * (1.0 + VELOCITY_SLACK), acc.shape), times,
+                  lambda k, j, v, lim: f"t={times[k]:.3f}s (sample {k}->{k + 1}): {JOINT_NAMES[j]} |qdd|={v:.2f} "
+                                       f"rad/s^2 exceeds limit {amax[j]:.1f} rad/s^2")
+    if n >= 3:
+        jerk = np.diff(acc, axis=0) / (0.5 * (dt[1:] + dt[:-1]))
+        jmax = np.asarray(safety.joint_jerk_limits, float)
+        _per_interval(out, "jerk", np.abs(jerk), np.broadcast_to(jmax * (1.0 + VELOCITY_SLACK), jerk.shape), times,
+                      lambda k, j, v, lim: f"t={times[k]:.3f}s (sample {k}->{k + 2}): {JOINT_NAMES[j]} "
+                                           f"|qddd|={v:.0f} rad/s^3 exceeds limit {jmax[j]:.0f} rad/s^3")
+    ws_lo, ws_hi = np.asarray(motion.workspace_min, float), np.asarray(motion.workspace_max, float)
+    tol_T = safety.tcp_pose_tolerance_m
+    for k in range(n):
+        T = kin.fk(Q[k])
+        t = float(times[k])
+        err = float(max(np.abs(T[:3, 3] - traj.Ts_world_tcp[k, :3, 3]).max(),
+                        np.abs(T[:3, :3] - traj.Ts_world_tcp[k, :3, :3]).max()))
+        if not err <= tol_T:
+            out.add("tcp", Violation("tcp_pose", k, t, "Ts_world_tcp", err, tol_T,
+                                     f"t={t:.3f}s (sample {k}): Ts_world_tcp differs from FK(q) by {err:.4f} "
+                                     f"(m or rotation-matrix entry); allowed {tol_T}"))
+        p = T[:3, 3]
+        for a in np.flatnonzero((p < ws_lo) | (p > ws_hi)):
+            axis = "xyz"[a]
+            lim = float(ws_lo[a] if p[a] < ws_lo[a] else ws_hi[a])
+            out.add(f"ws{axis}", Violation(
+                "workspace", k, t, axis, float(p[a]), lim,
+                f"t={t:.3f}s: TCP {axis}={p[a]:.4f} m outside the workspace [{ws_lo[a]:.3f}, {ws_hi[a]:.3f}] m"))
+    if collision is None or (out.first and not collide_when_refused):
+        return out.report(n, float("nan"))
+    rep = collision.check(kin, traj)
+    for c in rep.contacts:
+        out.add(f"c-{c.part}-{c.other}-{c.between_samples}", Violation(
+            "collision", c.sample, c.time_s, c.part, c.depth_m, c.allowed_m, c.message()))
+    return out.report(n, rep.min_clearance_m)
 
 
-def _resting_depths(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> dict[int, float]:
-    """Per other geom, the deepest penetration (m) of ``body`` in the state ``data`` as it stands (the
-    object at rest before it is grasped)."""
-    mujoco.mj_forward(model, data)
-    out: dict[int, float] = {}
-    for c in data.contact[: data.ncon]:
-        b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
-        if body in (b1, b2) and c.dist < 0.0:
-            og = int(c.geom2 if b1 == body else c.geom1)
-            out[og] = max(out.get(og, 0.0), float(-c.dist))
-    return out
+def _per_interval(out: _Collector, kind: str, value: np.ndarray, limit: np.ndarray, times: np.ndarray,
+                  message) -> None:
+    """Add one violation per joint for the first interval where ``value`` > ``limit`` ((K, 7) each)."""
+    bad = ~(value <= limit)
+    for j in np.flatnonzero(bad.any(axis=0)):
+        ks = np.flatnonzero(bad[:, j])
+        k = int(ks[0])
+        v, lim = float(value[k, j]), float(limit[k, j])
+        out.add(f"{kind}{j}", Violation(kind, k, float(times[k]), JOINT_NAMES[j], v, lim, message(k, j, v, lim)))
+        out.count[f"{kind}{j}"] += len(ks) - 1
 
 
 def check_trajectory(
-    scene: SceneModel,
+    scene: MjScene,
     kin: Fr3Kinematics,
     traj: JointTrajectory,
     cfg: MotionConfig,
@@ -142,124 +266,22 @@ def check_trajectory(
     ignore_bodies: Sequence[str] = (),
     base_data: mujoco.MjData | None = None,
     carried: CarriedObject | None = None,
+    safety: SafetyConfig | None = None,
 ) -> SafetyReport:
-    """Check a trajectory before it reaches the (simulated) robot.
+    """:func:`check_motion` against a compiled MuJoCo scene (``MjSceneCollisionModel``): tests and evaluators.
 
     Args:
         scene: compiled scene.
-        kin: FR3 kinematics (TCP poses are recomputed from ``traj.q``).
+        kin: FR3 kinematics.
         traj: trajectory to check.
-        cfg: workspace_min / workspace_max (m, world frame).
-        ignore_bodies: body names excluded from the collision check (e.g. the grasped
-            block and the block it is stacked on). Unknown names raise ``ConfigError``.
-        base_data: current world state; object poses are copied from it (default: the
-            model's reference configuration, i.e. blocks where the spec put them).
-        carried: the object in the jaws; while they are closed it moves with the TCP and
-            its contacts with anything but the robot count (beyond its tolerance).
-
-    Returns:
-        The report; see :func:`require_safe` to turn it into an exception.
+        cfg: workspace box.
+        ignore_bodies: body names excluded from the collision check; unknown names raise ``ConfigError``.
+        base_data: object poses (default: the model's reference configuration).
+        carried: the object in the jaws, posed from FK of q while they are closed.
+        safety: limits (default ``SafetyConfig()``).
     """
-    lo, hi = kin.lower - LIMIT_SLACK_RAD, kin.upper + LIMIT_SLACK_RAD
-    vmax = kin.velocity_limits * (1.0 + VELOCITY_SLACK)
-    ws_lo, ws_hi = np.asarray(cfg.workspace_min, float), np.asarray(cfg.workspace_max, float)
-    out = _Collector()
-    for t, q, qd in zip(traj.times, traj.q, traj.qd):
-        for j in np.flatnonzero((q < lo) | (q > hi)):
-            side, lim = ("below lower", kin.lower[j]) if q[j] < lo[j] else ("above upper", kin.upper[j])
-            out.add(f"q{j}", f"t={t:.3f}s: {ARM_JOINTS[j]} q={q[j]:.4f} rad {side} limit {lim:.4f} rad")
-        for j in np.flatnonzero(np.abs(qd) > vmax):
-            out.add(f"qd{j}", f"t={t:.3f}s: {ARM_JOINTS[j]} |qd|={abs(qd[j]):.3f} rad/s exceeds limit {kin.velocity_limits[j]:.2f} rad/s")
-        p = kin.fk(q)[:3, 3]
-        for a in np.flatnonzero((p < ws_lo) | (p > ws_hi)):
-            axis = "xyz"[a]
-            out.add(
-                f"ws{axis}",
-                f"t={t:.3f}s: TCP {axis}={p[a]:.4f} m outside the workspace [{ws_lo[a]:.3f}, {ws_hi[a]:.3f}] m",
-            )
-    n = len(traj.times)
-    collision_idx = sorted(set(range(0, n, COLLISION_STRIDE)) | {n - 1})
-    min_clear = _collisions(scene, traj, collision_idx, ignore_bodies, base_data, out, carried)
-    violations = out.messages()
-    return SafetyReport(ok=not violations, violations=violations, checked_samples=n, min_clearance_m=min_clear)
-
-
-def _collisions(
-    scene: SceneModel,
-    traj: JointTrajectory,
-    idx: Sequence[int],
-    ignore_bodies: Sequence[str],
-    base_data: mujoco.MjData | None,
-    out: _Collector,
-    carried: CarriedObject | None = None,
-) -> float:
-    """Contact check on the chosen samples; returns the minimum clearance (m)."""
-    model = scene.model
-    robot = _body_ids(model, ROBOT_BODIES, required=True)
-    ignored = _body_ids(model, ignore_bodies, required=True)
-    held = next(iter(_body_ids(model, [carried.body], required=True))) if carried else None
-    held_adr = int(model.jnt_qposadr[model.body_jntadr[held]]) if held is not None else None
-    support_id = (next(iter(_body_ids(model, [carried.support], required=True)))
-                  if carried is not None and carried.support else None)
-    closed = traj.gripper < 0.5 * float(np.max(traj.gripper)) if carried else np.zeros(len(traj.times), bool)
-    env = _environment_geoms(model, robot, ignored)
-    robot_geoms = [
-        g for g in range(model.ngeom)
-        if int(model.geom_bodyid[g]) in robot and (model.geom_contype[g] or model.geom_conaffinity[g])
-    ]
-    scratch = mujoco.MjData(model)
-    if base_data is not None:
-        scratch.qpos[:] = base_data.qpos
-    scratch.qvel[:] = 0.0
-    resting = _resting_depths(model, scratch, held) if held is not None and base_data is not None else {}
-    fromto = np.zeros(6)
-    min_clear = CLEARANCE_MAX_M
-    for k in idx:
-        scratch.qpos[scene.arm_qpos_adr] = traj.q[k]
-        scratch.qpos[scene.finger_qpos_adr] = traj.gripper[k]
-        holding = carried is not None and held_adr is not None and bool(closed[k])
-        if holding and carried is not None and held_adr is not None:
-            T_obj = traj.Ts_world_tcp[k] @ carried.T_tcp_obj
-            quat = np.zeros(4)
-            mujoco.mju_mat2Quat(quat, T_obj[:3, :3].reshape(-1))
-            scratch.qpos[held_adr:held_adr + 3] = T_obj[:3, 3]
-            scratch.qpos[held_adr + 3:held_adr + 7] = quat
-        elif held_adr is not None and base_data is not None:
-            scratch.qpos[held_adr:held_adr + 7] = base_data.qpos[held_adr:held_adr + 7]
-        mujoco.mj_forward(model, scratch)
-        t = float(traj.times[k])
-        for c in scratch.contact[: scratch.ncon]:
-            b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
-            if holding and carried is not None and held in (b1, b2):
-                other_b = b2 if b1 == held else b1
-                tol = carried.support_tolerance_m if other_b == support_id else carried.tolerance_m
-                og = c.geom2 if b1 == held else c.geom1
-                # what the object already presses into where it rests is the world's doing, not the robot's
-                tol += resting.get(og, 0.0)
-                if other_b in robot or -c.dist <= tol:
-                    continue
-                other = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, og) or model.body(other_b).name
-                out.add(f"held-{og}", f"t={t:.3f}s: carried {carried.body} <-> {other} "
-                                      f"(penetration {-c.dist * 1e3:.1f} mm; allowed {tol * 1e3:.1f} mm)")
-                continue
-            if (b1 in robot) == (b2 in robot):
-                continue  # environment-environment, or robot self-contact
-            rb, eb = (b1, b2) if b1 in robot else (b2, b1)
-            rg, eg = (c.geom1, c.geom2) if b1 in robot else (c.geom2, c.geom1)
-            if eb in ignored or eg not in env:
-                continue
-            other = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, eg) or model.body(eb).name
-            key = f"c{rb}-{eg}"
-            out.add(
-                key,
-                f"t={t:.3f}s: collision {model.body(rb).name} <-> {other} "
-                f"(penetration {max(0.0, -c.dist) * 1e3:.1f} mm; allowed 0 mm)",
-            )
-        for rg in robot_geoms:
-            for eg in env:
-                d = mujoco.mj_geomDistance(model, scratch, rg, eg, CLEARANCE_MAX_M, fromto)
-                min_clear = min(min_clear, float(d))
-    return min_clear
+    model = MjSceneCollisionModel(scene, ignore_bodies=ignore_bodies, base_data=base_data, carried=carried)
+    return check_motion(kin, traj, cfg, safety or SafetyConfig(), model)
 
 
 def require_safe(report: SafetyReport) -> None:
@@ -270,8 +292,12 @@ def require_safe(report: SafetyReport) -> None:
     more = len(report.violations) - len(shown)
     raise UnsafeTrajectory(
         f"trajectory failed {len(report.violations)} safety check(s): " + "; ".join(shown)
-        + (f"; ... {more} more" if more > 0 else "")
+        + (f"; ... {more} more" if more > 0 else ""),
+        violations=report.details,
     )
 
 
-__all__ = ["ROBOT_BODIES", "CarriedObject", "SafetyReport", "check_trajectory", "require_safe"]
+__all__ = [
+    "JOINT_NAMES", "ROBOT_BODIES", "CarriedObject", "SafetyReport", "Violation", "check_motion",
+    "check_trajectory", "require_safe",
+]

@@ -32,7 +32,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
-from novaplan_core.config import MotionConfig
+from novaplan_core.config import FR3_JOINT_ACCELERATION_LIMITS, MotionConfig
 from novaplan_core.errors import ConfigError, IKError
 from novaplan_core.robot.ik import solve_ik
 from novaplan_core.robot.kinematics import Fr3Kinematics
@@ -246,6 +246,7 @@ def plan_joint_trajectory(
     g = np.clip(g, 0.0, GRIPPER_MAX)
     q0 = np.clip(q0, kin.lower, kin.upper)
     vmax = cfg.velocity_scale * kin.velocity_limits
+    amax = cfg.acceleration_scale * np.asarray(FR3_JOINT_ACCELERATION_LIMITS, dtype=float)
 
     # 1-3: densify, IK, nominal durations. Knot 0 = q_start.
     Q, P, dt_nom, knot_g, knot_seg = [q0], [kin.fk(q0)[:3, 3]], [0.0], [g[0]], [-1]
@@ -312,7 +313,7 @@ def plan_joint_trajectory(
     # 5: spline, velocity verification and local time stretching.
     for _ in range(30):
         spl = _spline(times, Q_arr, stop)
-        ratio = _interval_speed_ratios(kin, spl, times, vmax, cfg.max_ee_speed_mps)
+        ratio = _interval_speed_ratios(kin, spl, times, vmax, cfg.max_ee_speed_mps, amax)
         worst = float(ratio.max())
         if worst <= 1.0 + 1e-6:
             break
@@ -320,7 +321,7 @@ def plan_joint_trajectory(
         times = np.concatenate([[0.0], np.cumsum(dts)])
     else:  # uniform stretching scales every velocity exactly
         spl = _spline(times, Q_arr, stop)
-        worst = float(_interval_speed_ratios(kin, spl, times, vmax, cfg.max_ee_speed_mps).max())
+        worst = float(_interval_speed_ratios(kin, spl, times, vmax, cfg.max_ee_speed_mps, amax).max())
         times = times * max(1.0, worst * 1.001)
         spl = _spline(times, Q_arr, stop)
 
@@ -337,13 +338,19 @@ def plan_joint_trajectory(
 
 def _interval_speed_ratios(
     kin: Fr3Kinematics, spl: CubicHermiteSpline, times: np.ndarray, vmax: np.ndarray, ee_max: float,
+    amax: np.ndarray,
 ) -> np.ndarray:
-    """Per knot interval (K-1,): max over the interval of joint speed / vmax and TCP speed / ee_max."""
+    """Per knot interval (K-1,): max over the interval of joint speed / vmax, TCP speed / ee_max and
+    sqrt(joint acceleration / amax) (the factor a time stretch must reach: acceleration scales as 1/s^2)."""
     K = len(times)
     u = np.linspace(0.0, 1.0, 9)
     t_fine = (times[:-1, None] + np.diff(times)[:, None] * u[None, :]).reshape(-1)
     qd = spl.derivative()(t_fine).reshape(K - 1, len(u), 7)
     ratio = np.abs(qd / vmax).max(axis=(1, 2))
+    # the cubic pieces' acceleration is linear in t: its extremes are at the knots, both sides
+    eps = 1e-9 * np.diff(times)
+    qdd = np.concatenate([spl.derivative(2)(times[:-1] + eps), spl.derivative(2)(times[1:] - eps)], axis=1)
+    ratio = np.maximum(ratio, np.sqrt(np.abs(qdd.reshape(K - 1, 2, 7) / amax).max(axis=(1, 2))))
     # TCP linear speed at the interval midpoints and ends (Jacobian evaluations are costly).
     q_mid = spl(t_fine).reshape(K - 1, len(u), 7)
     for j in (2, 4, 6):
