@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from app.guard import MAX_WS_CLIENTS
 from app.resume import add_parser as add_resume_parser
 from app.resume import write_run_options
 from novaplan_core.backends.registry import (
@@ -155,6 +156,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         _progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
                   f"{res.steps_completed}/{res.steps_total} steps, {res.wall_s:.1f} s{note}")
         episodes.append({**res.to_json(), "error": res.error})
+    from novaplan_core.planning.rollout_pool import join_rollout_workers
+
+    join_rollout_workers()  # no rollout thread outlives the run unseen
     rate = sum(e["success"] for e in episodes) / len(episodes)
     errors = sum(e["error"] is not None for e in episodes)
     summary = {"task": args.task, "goal": task.goal, "seed": args.seed, "episodes": episodes, "success_rate": rate, "errors": errors}
@@ -184,6 +188,8 @@ def cmd_console(args: argparse.Namespace) -> int:
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer,
                      api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
+                     allowed_origins=tuple(args.allowed_origin), allowed_hosts=tuple(args.allowed_host),
+                     max_clients=args.max_clients,
                      injections=parse_injections(args.inject), goal=args.goal)
     stream = None
     signals = contextlib.ExitStack()
@@ -334,6 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
     con.add_argument("--token", default=None,
                      help="bearer token for controlling API requests (>= 16 characters; default: generated and "
                           "printed once)")
+    con.add_argument("--allowed-origin", action="append", default=[], metavar="ORIGIN",
+                     help="also accept pages from ORIGIN (scheme://host[:port]) on the console's WebSockets and "
+                          "API; by default only the console's own origins are (repeatable)")
+    con.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                     help="also answer requests whose Host is NAME (e.g. the machine's LAN name); by default "
+                          "only --host and the loopback names are, against DNS rebinding (repeatable)")
+    con.add_argument("--max-clients", type=int, default=MAX_WS_CLIENTS,
+                     help=f"most concurrent WebSocket clients per server (default {MAX_WS_CLIENTS})")
     con.add_argument("--rerun", default=None, metavar="SINK",
                      help="also stream the episode live to rerun: 'spawn' (start a viewer), a viewer URL "
                           "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")

@@ -40,6 +40,8 @@ from app.console.rollout_panel import RolloutPanel, top_rollout_id
 from app.console.scene_view import SceneView, add_layer_controls
 from app.console.status import ConsoleStatus, RolloutProgressView
 from app.console.verification_panel import VerificationPanel
+from app.console.ws_guard import ClientCounter, guarded_viser_server
+from app.guard import MAX_WS_CLIENTS, RequestGuard
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, GoalError
 from novaplan_core.sim.injection import Injection
@@ -79,6 +81,10 @@ class ConsoleApp:
             watch). None: a fresh ``secrets.token_urlsafe`` one; see ``api_token``.
         injections: failures to inject into the simulated world (``novaplan_core.sim.injection``),
             for recovery demos.
+        allowed_origins: Origins besides the console's own whose pages may use its WebSockets and API
+            (``scheme://host[:port]``; ``app.guard``).
+        allowed_hosts: Host names besides ``host`` and the loopback names the servers answer to.
+        max_clients: Most concurrent WebSocket clients, per server (viser's and the API's event stream).
         goal: The goal in the operator's words on the task's scene (None: the task's own goal); the
             "Goal" box starts with it and stays editable while no episode runs.
     """
@@ -98,9 +104,16 @@ class ConsoleApp:
         api_port: int | None = None,
         api_token: str | None = None,
         injections: tuple[Injection, ...] = (),
+        allowed_origins: tuple[str, ...] = (),
+        allowed_hosts: tuple[str, ...] = (),
+        max_clients: int = MAX_WS_CLIENTS,
         goal: str | None = None,
     ):
         self._injections = tuple(injections)
+        self._guard = RequestGuard(host, allowed_origins=allowed_origins, allowed_hosts=allowed_hosts)
+        """Host/Origin policy of both servers; their ports are added once bound."""
+        self._max_clients = max_clients
+        self._viser_clients: ClientCounter | None = None
         self._realtime_factor = realtime_factor
         self._grasp_proposer = grasp_proposer
         self._host = host
@@ -212,7 +225,10 @@ class ConsoleApp:
         """Bind the viser server, build the UI and (if ``autostart``) start the episode."""
         if self._server is not None:
             raise RuntimeError("ConsoleApp.start() was already called")
-        server = viser.ViserServer(host=self._host, port=self._port, label="NovaPlan console", verbose=False)
+        # viser's WebSocket and pages pass the same Host/Origin checks as the API (app/console/ws_guard.py).
+        server, self._viser_clients = guarded_viser_server(self._guard, max_clients=self._max_clients,
+                                                           host=self._host, port=self._port,
+                                                           label="NovaPlan console", verbose=False)
         self._server = server
         server.gui.configure_theme(control_width="large", show_share_button=False)
         gate = self._may_decide
@@ -254,9 +270,11 @@ class ConsoleApp:
         if self._api_port is not None:
             from app.api import ApiServer, create_api  # deferred: FastAPI only when the API is wanted
 
-            self._api = ApiServer(create_api(self, self._api_token, self._runs_root), host=self._host,
-                                  port=self._api_port)
+            api = create_api(self, self._api_token, self._runs_root, guard=self._guard,
+                             max_ws_clients=self._max_clients)
+            self._api = ApiServer(api, host=self._host, port=self._api_port)
             self._api.start()
+            self._guard.add_port(self._api.port)
         if self._autostart:
             try:
                 self.start_episode()
@@ -364,6 +382,9 @@ class ConsoleApp:
             self._thread.join(timeout=EPISODE_JOIN_TIMEOUT_S)
             if self._thread.is_alive():
                 log.warning("episode thread still running %.0f s after abort", EPISODE_JOIN_TIMEOUT_S)
+        from novaplan_core.planning.rollout_pool import join_rollout_workers
+
+        join_rollout_workers()  # rollouts a stopped batch left running: joined, not abandoned
         self._pump.stop()
         if self._api is not None:
             self._api.stop()

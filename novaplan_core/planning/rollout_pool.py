@@ -24,11 +24,13 @@ bounded by their backend's own timeouts, and their results are dropped.
 from __future__ import annotations
 
 import inspect
+import logging
 import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as wait_futures
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -36,6 +38,8 @@ import mujoco
 
 from novaplan_core.errors import BackendPayloadError, BackendTimeout, ConfigError, EpisodeAborted
 from novaplan_core.types import Observation, Proposal, Rollout
+
+log = logging.getLogger(__name__)
 
 RolloutState = Literal["queued", "running", "done", "failed", "cancelled"]
 """queued: waiting for a worker; running: being generated; done: arrived; failed: raised;
@@ -52,6 +56,42 @@ service that does not report its capacity may run only one job at a time."""
 POLL_S = 0.1
 """Longest the calling thread waits for a worker message before re-checking the stop
 event and the batch timeout, seconds (bounds the E-STOP reaction time)."""
+
+JOIN_TIMEOUT_S = 10.0
+"""How long ``join_rollout_workers`` waits by default for rollouts still running, seconds."""
+
+_outstanding: set[Future] = set()
+"""Rollouts submitted to a worker and not finished, over every batch (a stopped or failed batch
+returns at once; its running rollouts were told to stop and end by their backend's deadline)."""
+_outstanding_lock = threading.Lock()
+
+
+def _track(future: Future) -> Future:
+    with _outstanding_lock:
+        _outstanding.add(future)
+
+    def done(f: Future) -> None:
+        with _outstanding_lock:
+            _outstanding.discard(f)
+
+    future.add_done_callback(done)
+    return future
+
+
+def join_rollout_workers(timeout_s: float = JOIN_TIMEOUT_S) -> int:
+    """Wait up to ``timeout_s`` for every rollout still running on a worker thread (call on shutdown).
+
+    Returns:
+        How many are still running after the wait (0: every rollout thread is done with its work).
+    """
+    with _outstanding_lock:
+        pending = set(_outstanding)
+    if not pending:
+        return 0
+    _, running = wait_futures(pending, timeout=timeout_s)
+    if running:
+        log.warning("%d rollout worker(s) still running %.1f s into shutdown", len(running), timeout_s)
+    return len(running)
 
 
 @dataclass(frozen=True)
@@ -337,7 +377,7 @@ def _run_pooled(batch: _Batch, collector: _Collector, workers: int, deadline: fl
     executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rollout")
     futures: list[Future] = []
     try:
-        futures = [executor.submit(batch.run, i, messages.put) for i in range(batch.total)]
+        futures = [_track(executor.submit(batch.run, i, messages.put)) for i in range(batch.total)]
         while collector.remaining:
             if batch.stopped():
                 raise _stop_error(collector)
@@ -356,4 +396,6 @@ def _run_pooled(batch: _Batch, collector: _Collector, workers: int, deadline: fl
         batch.halt.set()
         for f in futures:
             f.cancel()
+        # Returns at once (the first error propagates without waiting); what still runs is tracked and
+        # joined by ``join_rollout_workers`` when the console or the run shuts down.
         executor.shutdown(wait=False, cancel_futures=True)
