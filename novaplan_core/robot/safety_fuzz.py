@@ -96,7 +96,7 @@ class FuzzResult:
                 "accepted": list(self.accepted)}
 
 
-def _raw(times: np.ndarray, q: np.ndarray, qd: np.ndarray, gripper: np.ndarray, Ts: np.ndarray) -> JointTrajectory:
+def raw_trajectory(times: np.ndarray, q: np.ndarray, qd: np.ndarray, gripper: np.ndarray, Ts: np.ndarray) -> JointTrajectory:
     """A ``JointTrajectory`` whose constructor checks are bypassed: what arrives when a file or a wire
     delivers the arrays (the safety check must not rely on the constructor)."""
     traj = object.__new__(JointTrajectory)
@@ -142,12 +142,12 @@ def corrupt(case: FuzzCase | JointTrajectory, rng: np.random.Generator, *, kind:
     if kind == "position_jump":
         d = sign * float(rng.uniform(0.01, 0.5))
         q[k:, j] += d
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"step", "qd_consistency"}),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"step", "qd_consistency"}),
                           f"joint {j + 1} jumps {d:+.3f} rad at sample {k}")
     if kind == "position_spike":
         d = sign * float(rng.uniform(0.01, 0.5))
         q[k, j] += d
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"step", "qd_consistency"}),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"step", "qd_consistency"}),
                           f"joint {j + 1} sample {k} moved {d:+.3f} rad")
     if kind == "non_finite":
         arrs = [times, q, qd, g, Ts]
@@ -155,12 +155,12 @@ def corrupt(case: FuzzCase | JointTrajectory, rng: np.random.Generator, *, kind:
         flat = arrs[a].reshape(-1)
         i = int(rng.integers(0, flat.size))
         flat[i] = float(rng.choice([np.nan, np.inf, -np.inf]))
-        return Corruption(kind, _raw(*arrs), frozenset({"non_finite"}), f"{ARRAYS[a]} element {i} = {flat[i]}")
+        return Corruption(kind, raw_trajectory(*arrs), frozenset({"non_finite"}), f"{ARRAYS[a]} element {i} = {flat[i]}")
     if kind == "held_pose_nan":
         closed = g < 0.5 * float(g.max()) if float(g.max()) > 0 else np.ones(n, bool)
         idx = np.flatnonzero(closed) if closed.any() else np.arange(n)
         Ts[idx] = np.nan
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"non_finite"}),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"non_finite"}),
                           f"Ts_world_tcp NaN at {len(idx)} closed-jaw sample(s)")
     if kind == "time_order":
         how = int(rng.integers(0, 3))
@@ -170,12 +170,12 @@ def corrupt(case: FuzzCase | JointTrajectory, rng: np.random.Generator, *, kind:
             times[k] = times[k - 1] - float(rng.uniform(1e-4, 0.05))
         else:
             times[k], times[k + 1] = times[k + 1], times[k]
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"time"}),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"time"}),
                           f"time stamp {k} {['repeated', 'stepped back', 'swapped'][how]}")
     if kind == "velocity_spike":
         d = sign * float(rng.uniform(0.5, 2.0))
         qd[k, j] += d
-        return Corruption(kind, _raw(times, q, qd, g, Ts),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts),
                           frozenset({"qd_consistency", "acceleration", "velocity"}),
                           f"qd[{k}, joint {j + 1}] {d:+.2f} rad/s")
     if kind == "acceleration_bump":
@@ -186,22 +186,22 @@ def corrupt(case: FuzzCase | JointTrajectory, rng: np.random.Generator, *, kind:
         q[:, j] += amp * b
         qd[:, j] += amp * db
         Ts_new = Ts if kin is None else np.stack([kin.fk(qi) for qi in q])
-        return Corruption(kind, _raw(times, q, qd, g, Ts_new),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts_new),
                           frozenset({"acceleration", "jerk", "qd_consistency"}),
                           f"joint {j + 1} bump {amp:+.3f} rad over {width * 1e3:.0f} ms at t={times[k]:.2f}s "
                           f"(peak {abs(amp) * 2 * np.pi ** 2 / width ** 2:.0f} rad/s^2)")
     if kind == "time_compression":
         f = float(rng.uniform(4.0, 6.0))
-        return Corruption(kind, _raw(times / f, q, qd * f, g, Ts),
+        return Corruption(kind, raw_trajectory(times / f, q, qd * f, g, Ts),
                           frozenset({"velocity", "step", "acceleration", "jerk"}), f"{f:.1f}x faster")
     if kind == "gripper_range":
         g[k] = float(rng.choice([-float(rng.uniform(0.001, 0.02)), GRIPPER_MAX + float(rng.uniform(0.001, 0.02))]))
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"gripper"}), f"gripper[{k}] = {g[k]:.4f} m")
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"gripper"}), f"gripper[{k}] = {g[k]:.4f} m")
     if kind == "tcp_pose":
         off = rng.normal(size=3)
         off *= float(rng.uniform(0.02, 0.05)) / np.linalg.norm(off)
         Ts[k, :3, 3] += off
-        return Corruption(kind, _raw(times, q, qd, g, Ts), frozenset({"tcp_pose"}),
+        return Corruption(kind, raw_trajectory(times, q, qd, g, Ts), frozenset({"tcp_pose"}),
                           f"Ts_world_tcp[{k}] moved {np.linalg.norm(off) * 1e3:.0f} mm off FK(q)")
     # into_obstacle: a smooth, consistent dip of the whole arm toward the obstacle
     if kin is None or obstacle is None:
@@ -216,7 +216,7 @@ def corrupt(case: FuzzCase | JointTrajectory, rng: np.random.Generator, *, kind:
     q = q + b[:, None] * dq
     qd = qd + db[:, None] * dq
     Ts_new = np.stack([kin.fk(qi) for qi in q])
-    return Corruption("into_obstacle", _raw(times, q, qd, g, Ts_new), frozenset({"collision"}),
+    return Corruption("into_obstacle", raw_trajectory(times, q, qd, g, Ts_new), frozenset({"collision"}),
                       f"dip of {np.linalg.norm(target - P[kc]) * 1e3:.0f} mm toward the obstacle at t={times[kc]:.2f}s")
 
 
@@ -319,4 +319,7 @@ def synthetic_cases(model: mujoco.MjModel, kin: Fr3Kinematics, motion: MotionCon
             FuzzCase("place", place, place_world, obstacle_world=obstacle)]
 
 
-__all__ = ["KINDS", "Corruption", "FuzzCase", "FuzzResult", "block_points", "corrupt", "run_fuzz", "synthetic_cases"]
+__all__ = [
+    "KINDS", "Corruption", "FuzzCase", "FuzzResult", "block_points", "corrupt", "raw_trajectory", "run_fuzz",
+    "synthetic_cases",
+]
