@@ -134,6 +134,9 @@ def test_the_pending_folder_moves_up_and_the_others_fold(server) -> None:
     flow = FlowPanel(server, submit=sent.append, gate=lambda e: True)
     flow.pending_order = PENDING_ORDER
     home = float(recovery.folder.order)
+    images = server.gui.add_folder("Images that follow")
+    images_home = float(images.order)
+    recovery.follow(images)
     for panel in (recovery, flow):
         panel.show_event(_Event(kind="observation", step=3, data={"obs": _obs()}))
         assert panel.state.content == "_Nothing for step 3 yet._" and not panel.body_visible
@@ -141,11 +144,12 @@ def test_the_pending_folder_moves_up_and_the_others_fold(server) -> None:
     for panel in (recovery, flow):
         panel.show_request(request)
     assert recovery.body_visible and float(recovery.folder.order) == PENDING_ORDER
-    assert "Pending" in recovery.state.content
+    assert "Pending" in recovery.state.content and float(images.order) == pytest.approx(PENDING_ORDER + 0.01)
     assert not flow.body_visible and float(flow.folder.order) != PENDING_ORDER
     for panel in (recovery, flow):  # answered from elsewhere (the API)
         panel.show_request(None)
     assert recovery.phase == "answered" and float(recovery.folder.order) == home and not recovery.body_visible
+    assert float(images.order) == images_home
 
 
 def test_the_crop_shows_the_star_at_its_centre_enlarged() -> None:

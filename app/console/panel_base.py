@@ -38,6 +38,8 @@ RULE_UNEDITED = "_{label} sends the fields as shown (the planner's values); chan
 """Line above the approve button while the fields hold the request's values."""
 RULE_EDITED = "**Edited:** {changes}.  \n_{label} sends these values (logged as `{action}`)._"
 """Line above the approve button once a field differs from the request."""
+FOLLOWER_STEP = 0.01
+"""viser order step between a pending folder and the folders that follow it up."""
 RULE_NO_FIELDS = "_Nothing to edit here: each button sends what it says._"
 """Line of the panels without editable fields."""
 
@@ -83,6 +85,8 @@ class KindPanel:
         self._home_order: float | None = None
         self.pending_order: float | None = None
         """viser order the folder takes while its decision is pending (None: it stays in place)."""
+        self._followers: list[tuple[Any, float]] = []
+        """Folders (with their home orders) that move up right after this one while it is pending."""
         self._step: int | None = None
         self._phase = "empty"
         """empty (nothing this step), content (shown, not decided here), pending, answered."""
@@ -126,6 +130,11 @@ class KindPanel:
         self._approve_label, self._approve_plain = label, plain
         self._approve = self.button(gui.add_button(label, disabled=True, **kwargs), self._approved)
         return self._approve
+
+    def follow(self, folder: Any) -> None:
+        """Let ``folder`` (e.g. the rollout images) move up with this panel while its decision is pending."""
+        self._followers.append((folder, float(folder.order)))
+        self._relayout()
 
     def watch(self, *handles: Any) -> None:
         """Refresh the approve button's line whenever one of these fields changes."""
@@ -278,3 +287,7 @@ class KindPanel:
                 else self._home_order
             if float(self._folder.order) != order:
                 self._folder.order = order
+            for i, (folder, home) in enumerate(self._followers, start=1):
+                follow = order + FOLLOWER_STEP * i if order != self._home_order else home
+                if float(folder.order) != follow:
+                    folder.order = follow

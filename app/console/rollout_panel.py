@@ -55,7 +55,7 @@ class RolloutPanel:
 
     def __init__(self, server: viser.ViserServer):
         self._flows: dict[int, np.ndarray] = {}
-        with server.gui.add_folder("Rollouts"):
+        with server.gui.add_folder("Rollouts") as folder:
             self._proposal = server.gui.add_markdown("_Waiting for the first proposal..._")
             self.grid = server.gui.add_image(
                 _PLACEHOLDER,
@@ -73,6 +73,8 @@ class RolloutPanel:
                 jpeg_quality=85,
                 visible=False,
             )
+        self.folder = folder
+        """The folder; it follows the rollout choice up while that is pending."""
 
     def new_step(self, step: int) -> None:
         """Forget the last step's rollouts: say that none are there yet for ``step``."""

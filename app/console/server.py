@@ -257,6 +257,7 @@ class ConsoleApp:
         panels += [
             FlowPanel(server, submit=submit, gate=gate),
             GraspPanel(server, self._grasp_view, submit=submit, gate=gate, control=control),
+        panels[-1].follow(self._rollouts.folder)  # the grid moves up with the rollout choice
             MotionPanel(server, submit=submit, gate=gate),
             VerificationPanel(server, submit=submit, gate=gate),
             RecoveryPanel(server, submit=submit, gate=gate, control=control),
