@@ -31,7 +31,7 @@ from novaplan_core.errors import PerceptionError
 from novaplan_core.perception.props import perceive_receptacle
 from novaplan_core.perception.scene_state import PerceivedObject, perceive_object
 from novaplan_core.perception.segmentation import colour_mask, colour_of
-from novaplan_core.planning.goal_grammar import GoalPlan, parse_goal
+from novaplan_core.planning.goal_grammar import HANDLE_MIN_PIXELS, GoalPlan, parse_goal
 from novaplan_core.planning.placement_rules import Placement, drawer_action, is_inside, placement_action
 from novaplan_core.planning.postprocess import (
     ConstraintContext,
@@ -46,8 +46,6 @@ from novaplan_core.types import Observation, Proposal
 FOUND_MIN_PIXELS = 120
 """The searched block counts as found when its colour mask has at least this many pixels (a block
 in an opened drawer shows 300-900; a sliver seen through a gap does not count)."""
-HANDLE_MIN_PIXELS = 40
-"""A drawer handle with fewer mask pixels than this is not visible."""
 OPENED_SHIFT_M = 0.08
 """A drawer whose handle is seen this far from where it was first seen is open (whatever the critic
 said of the step that pulled it), metres: two thirds of a 12 cm slide."""
