@@ -31,8 +31,9 @@ from novaplan_core.backends.registry import (
     make_imaginer,
     make_planner,
     make_robot_factory,
+    make_segmenter,
 )
-from novaplan_core.config import NovaPlanConfig, PlannerConfig
+from novaplan_core.config import MODEL_DTYPES, LearnedModelsConfig, NovaPlanConfig, PlannerConfig
 from novaplan_core.errors import NovaPlanError
 
 EXIT_EPISODE_ERROR = 3
@@ -80,6 +81,13 @@ def _config(args: argparse.Namespace) -> NovaPlanConfig:
     return dataclasses.replace(cfg, planner=planner)
 
 
+def _models_config(args: argparse.Namespace) -> LearnedModelsConfig:
+    """Device, dtype and CPU threads of the in-process models (``--model-*``; defaults for a resumed run without them)."""
+    return LearnedModelsConfig(device=getattr(args, "model_device", None) or "auto",
+                               dtype=getattr(args, "model_dtype", None) or "auto",
+                               torch_threads=getattr(args, "model_threads", None))
+
+
 def _depth_choice(args: argparse.Namespace) -> str:
     return args.depth or ("sim" if args.video == "sim" else "novaplan")
 
@@ -98,7 +106,10 @@ def _backends(args: argparse.Namespace, cfg: NovaPlanConfig, world: object) -> d
 
     return {
         "grasp_proposer": make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None,
-        "imaginer": make_imaginer(args.video, _depth_choice(args), world),
+        "imaginer": make_imaginer(args.video, _depth_choice(args), world, depth_weights=getattr(args, "depth_weights", None),
+                                  models=_models_config(args)),
+        "segmenter": make_segmenter(getattr(args, "segmenter", None) or "palette",
+                                    getattr(args, "segmenter_weights", None), _models_config(args)),
         "hand_estimator": make_hand_estimator(_hand_choice(args)),
         "robot_factory": make_robot_factory(args.robot, args.handoff_dir, args.handoff_wait, camera_pose()),
         "injections": parse_injections(args.inject),
@@ -187,6 +198,7 @@ def cmd_console(args: argparse.Namespace) -> int:
                                 "use real backends with `novaplan run`")
     app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
                      runs_root=Path(args.runs_dir), grasp_proposer=proposer,
+                     segmenter=make_segmenter(args.segmenter, args.segmenter_weights, _models_config(args)),
                      api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
                      allowed_origins=tuple(args.allowed_origin), allowed_hosts=tuple(args.allowed_host),
                      max_clients=args.max_clients,
@@ -254,6 +266,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         rel = ReliabilityBenchConfig(seed=args.seed, kills=args.kills)
         result = run_reliability_benchmark(rel, runs_dir=Path(args.runs_dir) / "bench_reliability", progress=_progress)
+    elif args.suite == "models":
+        from novaplan_core.bench.models import run_models_benchmark
+
+        result = run_models_benchmark(repeats=args.repeats, seed=args.seed, models=_models_config(args),
+                                      sam3_weights=args.segmenter_weights, depth_weights=args.depth_weights,
+                                      progress=_progress)
     else:  # argparse restricts the choices
         raise NovaPlanError(f"unknown benchmark suite {args.suite!r}")
     if args.json:
@@ -277,6 +295,22 @@ def cmd_export_rrd(args: argparse.Namespace) -> int:
         print(f"{summary['out']}: {summary['steps']} steps, {len(summary['entities'])} entities, "
               f"{summary['bytes'] / 1e6:.1f} MB{note}")
     return 0
+
+
+def _add_model_flags(sp: argparse.ArgumentParser) -> None:
+    """The in-process models' options (the models extra): weights directories, device, dtype, CPU threads."""
+    sp.add_argument("--segmenter-weights", default=None, metavar="DIR",
+                    help="SAM3 checkpoint directory (facebook/sam3, read locally, never downloaded; default "
+                         "$NOVAPLAN_SAM3_WEIGHTS)")
+    sp.add_argument("--depth-weights", default=None, metavar="DIR",
+                    help="metric depth checkpoint directory (Depth-Anything-V2-Metric-Indoor-*-hf; default "
+                         "$NOVAPLAN_DEPTH_WEIGHTS)")
+    sp.add_argument("--model-device", default="auto", metavar="DEVICE",
+                    help="device of the in-process models: auto (CUDA when present, else CPU), cpu, cuda, cuda:N")
+    sp.add_argument("--model-dtype", choices=MODEL_DTYPES, default="auto",
+                    help="dtype of the in-process models (auto: float32 on CPU, bfloat16 or float16 on CUDA)")
+    sp.add_argument("--model-threads", type=int, default=None, metavar="N",
+                    help="CPU threads torch may use (default: torch's own, one per core)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -313,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
                              + " (default: sim with --video sim, else novaplan)")
         sp.add_argument("--robot", choices=sorted(ROLE_CHOICES["robot"]), default="sim",
                         help="robot that executes: " + help_text("robot"))
+        sp.add_argument("--segmenter", choices=sorted(ROLE_CHOICES["segmenter"]), default="palette",
+                        help="masks of the tracked object in each rollout: " + help_text("segmenter"))
+        _add_model_flags(sp)
         sp.add_argument("--inject", action="append", default=[], metavar="KIND@STEP",
                         help="inject a failure into the simulated world for a recovery demo: slip@STEP (the "
                              "carried object slides out of the gripper), misplace@STEP (knocked off its place "
@@ -353,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world", "tasks", "goals", "console", "reliability"],
+    bench.add_argument("suite", choices=["core", "world", "tasks", "goals", "console", "reliability", "models"],
                        help="core: the grounding stages on one rendered rollout; world: simulated video "
                             "generation speed and the scorer's precision at 1; tasks: the simulated task "
                             "suite run autonomously (success per task and per step, recoveries, time per step) "
@@ -362,10 +399,13 @@ def build_parser() -> argparse.ArgumentParser:
                             "console's scene update, "
                             "update rate during execution, click-to-acknowledgement in headless Chromium and "
                             "update rate with 10 viewers; reliability: corrupt trajectories refused, API "
-                            "fuzz 5xx, SIGKILLs of an episode then export-rrd / Replay / resume, E-STOP -> hold")
+                            "fuzz 5xx, SIGKILLs of an episode then export-rrd / Replay / resume, E-STOP -> hold; models: per-frame "
+                            "latency of the in-process models (SAM3 image and video, metric depth) on tiny random "
+                            "checkpoints, and on --segmenter-weights / --depth-weights when given")
     bench.add_argument("--kills", type=int, default=10,
                        help="reliability: SIGKILLs of the episode at random moments (default 10)")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
+    _add_model_flags(bench)
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
     bench.add_argument("--trials", type=int, default=3, help="tasks: episodes per task (default 3)")

@@ -179,6 +179,48 @@ class PlannerConfig:
             raise ConfigError(f"max_concurrent_rollouts={n!r} must be None (ask the backend) or an int >= 1")
 
 
+MODEL_DEVICES = ("auto", "cpu", "cuda")
+"""Device choices of the in-process models (``cuda:N`` also accepted): auto is CUDA when present, else CPU."""
+MODEL_DTYPES = ("auto", "float32", "bfloat16", "float16")
+"""Dtype choices of the in-process models: auto is float32 on CPU, bfloat16 (float16 without bf16) on CUDA."""
+
+
+@dataclass(frozen=True)
+class LearnedModelsConfig:
+    """In-process learned perception (``novaplan_core.models``: SAM3, metric monocular depth; the models extra)."""
+
+    device: str = "auto"
+    """Torch device: one of ``MODEL_DEVICES`` or ``cuda:N``."""
+    dtype: str = "auto"
+    """Weights and activations dtype: one of ``MODEL_DTYPES``."""
+    torch_threads: int | None = None
+    """CPU threads torch may use (``torch.set_num_threads``); None leaves torch's default (one per core)."""
+    sam3_score_threshold: float = 0.5
+    """Least detection score (presence x query probability) of a SAM3 instance kept, in [0, 1]."""
+    sam3_mask_threshold: float = 0.5
+    """Mask probability above which a SAM3 pixel belongs to the instance, in (0, 1)."""
+    sam3_batch_frames: int = 4
+    """Frames per forward pass of the per-image SAM3 model (``segment``, and ``masks`` without the video model)."""
+    depth_batch_frames: int = 4
+    """Frames per forward pass of the depth model."""
+    depth_min_m: float = 0.05
+    """Metric depth below this is not valid (the head's floor), metres."""
+
+    def __post_init__(self) -> None:
+        if self.device not in MODEL_DEVICES and not (self.device.startswith("cuda:") and self.device[5:].isdigit()):
+            raise ConfigError(f"model device {self.device!r}; allowed: {', '.join(MODEL_DEVICES)} or cuda:N")
+        if self.dtype not in MODEL_DTYPES:
+            raise ConfigError(f"model dtype {self.dtype!r}; allowed: {', '.join(MODEL_DTYPES)}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ConfigError(f"torch_threads={self.torch_threads}; allowed: None or >= 1")
+        _check_range("sam3_score_threshold", self.sam3_score_threshold, 0.0, 1.0)
+        _check_range("sam3_mask_threshold", self.sam3_mask_threshold, 1e-6, 1.0 - 1e-6)
+        for name in ("sam3_batch_frames", "depth_batch_frames"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}={getattr(self, name)}; allowed: >= 1")
+        _check_range("depth_min_m", self.depth_min_m, 0.0, 10.0)
+
+
 FR3_JOINT_ACCELERATION_LIMITS: tuple[float, ...] = (10.0,) * 7
 """FR3 joint acceleration limits (Franka "Limits for Franka Research 3"), rad/s^2, joints 1-7."""
 FR3_JOINT_JERK_LIMITS: tuple[float, ...] = (5000.0,) * 7

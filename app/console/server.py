@@ -74,6 +74,7 @@ class ConsoleApp:
         realtime_factor: 1 paces robot motion to wall-clock time so the operator can
             watch it and E-STOP it; 0 runs the physics as fast as it goes.
         grasp_proposer: grasp backend for the episode (None: the built-in sampler).
+        segmenter: masks of the tracked object in rollouts (``--segmenter sam3``; None: the palette).
         api_port: Port of the HTTP API (``app.api``) served beside the console on ``host``
             (0: any free port; None: no API).
         api_token: The control token: controlling API requests carry it as a bearer token, and a
@@ -101,6 +102,7 @@ class ConsoleApp:
         autostart: bool = True,
         realtime_factor: float = 1.0,
         grasp_proposer: object = None,
+        segmenter: object = None,
         api_port: int | None = None,
         api_token: str | None = None,
         injections: tuple[Injection, ...] = (),
@@ -116,6 +118,7 @@ class ConsoleApp:
         self._viser_clients: ClientCounter | None = None
         self._realtime_factor = realtime_factor
         self._grasp_proposer = grasp_proposer
+        self._segmenter = segmenter
         self._host = host
         self._port = port
         self._task_name = task_name
@@ -309,6 +312,7 @@ class ConsoleApp:
                 listeners=[self._on_event],
                 realtime_factor=self._realtime_factor,
                 grasp_proposer=self._grasp_proposer,
+                segmenter=self._segmenter,
                 injections=self._injections,
             )
             if self._paused:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from novaplan_core.config import GraspConfig
+from novaplan_core.config import GraspConfig, LearnedModelsConfig
 from novaplan_core.errors import ConfigError
 
 ROLE_CHOICES: dict[str, dict[str, str]] = {
@@ -16,6 +16,13 @@ ROLE_CHOICES: dict[str, dict[str, str]] = {
     "depth": {
         "sim": "the simulated video model's own relative depth (only with --video sim)",
         "novaplan": "NovaPlan's object-flow service at $NOVAPLAN_OBJECT_FLOW_SERVER_URL (default :7001)",
+        "transformers": "a metric monocular model in-process (Depth Anything V2 metric, the models extra) from "
+                        "--depth-weights DIR or $NOVAPLAN_DEPTH_WEIGHTS; with --video sim it replaces the simulated depth",
+    },
+    "segmenter": {
+        "palette": "HSV colour masks of the simulated world's coloured objects (offline)",
+        "sam3": "SAM3 in-process (the models extra) from --segmenter-weights DIR or $NOVAPLAN_SAM3_WEIGHTS: the "
+                "tracked object's masks from its name, propagated over each rollout's frames",
     },
     "hand": {
         "sim": "the simulated HaMeR-like estimator (reads the simulated video's hand; only with --video sim)",
@@ -62,20 +69,62 @@ def make_grasp_proposer(name: str, cfg: GraspConfig) -> Any:
     return AntipodalGraspProposer.from_config(cfg)
 
 
-def make_imaginer(video: str, depth: str, world: Any) -> Any:
-    """Where the loop's rollouts come from: the simulated world, or a video service + depth service."""
+SAM3_WEIGHTS_ENV = "NOVAPLAN_SAM3_WEIGHTS"
+"""Environment variable naming the SAM3 checkpoint directory when --segmenter-weights is not given."""
+DEPTH_WEIGHTS_ENV = "NOVAPLAN_DEPTH_WEIGHTS"
+"""Environment variable naming the depth checkpoint directory when --depth-weights is not given."""
+
+
+def make_segmenter(name: str, weights: str | None = None, models: LearnedModelsConfig | None = None) -> Any:
+    """The loop's segmenter of rollouts: None for the palette (the loop's default), else SAM3 loaded once now.
+
+    Raises:
+        ConfigError: torch/transformers missing, or no usable checkpoint (one line naming what was expected).
+    """
+    _check("segmenter", name)
+    if name == "palette":
+        if weights:
+            raise ConfigError("--segmenter-weights goes with --segmenter sam3")
+        return None
+    from novaplan_core.models.runtime import weights_dir
+    from novaplan_core.models.sam3 import Sam3Segmenter
+
+    return Sam3Segmenter(weights_dir("--segmenter-weights", SAM3_WEIGHTS_ENV, weights), models)
+
+
+def make_depth_estimator(weights: str | None = None, models: LearnedModelsConfig | None = None) -> Any:
+    """The in-process metric depth model (``--depth transformers``), loaded once now."""
+    from novaplan_core.models.depth import TransformersDepthEstimator
+    from novaplan_core.models.runtime import weights_dir
+
+    return TransformersDepthEstimator(weights_dir("--depth-weights", DEPTH_WEIGHTS_ENV, weights), models)
+
+
+def make_imaginer(video: str, depth: str, world: Any, *, depth_weights: str | None = None,
+                  models: LearnedModelsConfig | None = None) -> Any:
+    """Where the loop's rollouts come from: the simulated world, or a video service + depth service.
+
+    ``--depth transformers`` gives either kind the in-process depth model's depth instead.
+    """
     _check("video", video)
     _check("depth", depth)
+    if depth_weights and depth != "transformers":
+        raise ConfigError("--depth-weights goes with --depth transformers")
     from novaplan_core.planning.imagination import ServiceImaginer
     from novaplan_core.sim.imaginer import SimImaginer
     from novaplan_core.sim.video_model import SimVideoModel
 
     if video == "sim":
+        if depth == "transformers":
+            from novaplan_core.models.depth import LearnedDepthImaginer
+
+            return LearnedDepthImaginer(SimImaginer(SimVideoModel(world)), make_depth_estimator(depth_weights, models))
         if depth != "sim":
             raise ConfigError(f"--depth {depth} goes with a real video backend; the simulated video has its own depth")
         return SimImaginer(SimVideoModel(world))
     if depth == "sim":
-        raise ConfigError(f"--video {video} needs a depth service for its frames: add --depth novaplan")
+        raise ConfigError(f"--video {video} needs a depth model for its frames: add --depth novaplan or "
+                          "--depth transformers")
     from novaplan_core.backends.novaplan_services import NovaPlanObjectFlowClient
 
     if video == "novaplan":
@@ -86,6 +135,8 @@ def make_imaginer(video: str, depth: str, world: Any) -> Any:
         from novaplan_core.backends.openai_videos import OpenAIVideosClient
 
         model = OpenAIVideosClient()
+    if depth == "transformers":
+        return ServiceImaginer(model, make_depth_estimator(depth_weights, models))
     return ServiceImaginer(model, NovaPlanObjectFlowClient())
 
 
@@ -142,6 +193,10 @@ pointing each role at a real model (all offline-simulated by default):
                               model, e.g. Wan 2.2 I2V under vLLM-Omni>, NOVAPLAN_VIDEOS_API_KEY (or OPENAI_API_KEY)
   depth    --depth novaplan   NOVAPLAN_OBJECT_FLOW_SERVER_URL=http://host:7001 (relative video depth, then
                               calibrated against the sensor here)
+           --depth transformers  --depth-weights DIR or NOVAPLAN_DEPTH_WEIGHTS=DIR: Depth Anything V2 metric
+                              in-process (pip install -e ".[models]"), calibrated the same way
+  segment  --segmenter sam3   --segmenter-weights DIR or NOVAPLAN_SAM3_WEIGHTS=DIR: SAM3 in-process (facebook/sam3),
+                              with --model-device auto|cpu|cuda[:N] and --model-dtype auto|float32|bfloat16|float16
   hand     --hand novaplan    NOVAPLAN_HAND_FLOW_SERVER_URL=http://host:8080/predict (HaMeR hand meshes)
   grasp    --grasp graspgen   NOVAPLAN_GRASPGEN_ENDPOINT=tcp://host:5556 (GraspGen ZMQ server)
   planner  --vlm openai       NOVAPLAN_VLM_BASE_URL (or OPENAI_BASE_URL), NOVAPLAN_VLM_MODEL,

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from novaplan_core.backends.protocols import Segmenter
 from novaplan_core.config import NovaPlanConfig
+from novaplan_core.errors import PerceptionError
 from novaplan_core.perception.depth_calibration import DepthCalibration, calibrate_depth
 from novaplan_core.perception.object_flow import ObjectFlow, object_flow
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
@@ -59,11 +61,22 @@ class RolloutAnalysis:
         return None if pts is None else pts.mean(axis=0)
 
 
-def analyze_rollout(rollout: Rollout, obs: Observation, cfg: NovaPlanConfig) -> RolloutAnalysis:
-    """Calibrate depth against ``obs`` and track the proposal's object through the video."""
+def analyze_rollout(rollout: Rollout, obs: Observation, cfg: NovaPlanConfig, *,
+                    segmenter: Segmenter | None = None) -> RolloutAnalysis:
+    """Calibrate depth against ``obs`` and track the proposal's object through the video.
+
+    Args:
+        segmenter: masks the tracked object in every frame (``--segmenter``); None is the palette.
+    """
     cal = calibrate_depth(rollout.depth[0], obs.depth, cfg.depth)
     depth = cal.apply(rollout.depth)
-    masks = masks_video(rollout.frames, rollout.proposal.track_object)
+    if segmenter is None:
+        masks = masks_video(rollout.frames, rollout.proposal.track_object)
+    else:
+        masks = segmenter.masks(rollout.frames, rollout.proposal.track_object)
+        if masks.shape != rollout.frames.shape[:3] or masks.dtype != np.bool_:
+            raise PerceptionError(f"segmenter {segmenter.name!r} returned {masks.shape} {masks.dtype} masks; "
+                                  f"expected {rollout.frames.shape[:3]} bool")
     flow = object_flow(rollout.frames, depth, masks, obs.intrinsics, cfg.object_flow)
     return RolloutAnalysis(
         rollout_id=rollout.rollout_id, calibration=cal, depth_metric=depth, masks=masks, flow=flow,

@@ -92,7 +92,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self, world: Cell, task: Task, supervisor: Supervisor, cfg: NovaPlanConfig, *,
         runs_root: Path, seed: int, listeners: Sequence[Listener] = (),
         progress: Callable[[str], None] | None = None, realtime_factor: float = 0.0,
-        grasp_proposer: Any = None, imaginer: Imaginer | None = None,
+        grasp_proposer: Any = None, imaginer: Imaginer | None = None, segmenter: Any = None,
         hand_estimator: Any = None, robot_factory: Callable[[Path], Any] | None = None,
         injections: Sequence[object] = (), planner: Planner | None = None,
         resume: ResumeState | None = None,
@@ -101,6 +101,8 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             realtime_factor: 0 runs the physics as fast as it goes (headless); 1 paces execution
                 to wall-clock time so an operator can watch and stop it (the console).
             grasp_proposer: grasp backend (see ``backends.registry``); default the built-in sampler.
+            segmenter: masks the tracked object in every rollout (a ``Segmenter``: SAM3, see
+                ``backends.registry.make_segmenter``); None: the palette (HSV colour masks).
             imaginer: where rollouts come from (see ``planning.imagination``); default the
                 cell's (``Cell.default_imaginer``: the simulated video model).
             hand_estimator: a ``HandEstimator`` backend (NovaPlan's hand-flow service) for hand
@@ -134,6 +136,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         self.evaluator = roles.evaluator
         self.grasp_proposer = grasp_proposer
         self.hand_backend = hand_estimator
+        self.segmenter = segmenter
         self.planner: Planner = planner or OfflinePlanner(task.goal, cfg.planner)
         self._resume = resume
         self.episode_id = resume.episode_id if resume is not None else new_episode_id(task.name, seed)
@@ -186,7 +189,8 @@ class EpisodeRunner(CandidateStage, GroundingStage):
         result, ranker = plan_strategic(
             self.planner, self.imaginer, self.cfg, obs, self.world.model, self.world.copy_data(), horizon,
             seed=self.seed * 100_000 + step * 1_000 + 500,
-            on_rollout=lambda n: self._emit("search_progress", step, None, done=n, total=total))
+            on_rollout=lambda n: self._emit("search_progress", step, None, done=n, total=total),
+            segmenter=self.segmenter)
         tree = result.tree_json()
         record = {"horizon": horizon, "plan": [p.record() for p in result.plan], "score": result.score,
                   "finished": result.finished, "rank_calls": result.rank_calls, "depth_reached": result.depth_reached,

@@ -124,6 +124,8 @@ class LoopBase:
     hand_estimator: RolloutHandEstimator
     evaluator: Evaluator | None
     hand_backend: Any
+    segmenter: Any
+    """Masks of the tracked object in rollouts (``Segmenter``); None: the palette."""
     grasp_proposer: Any
     planner: Planner
     log: EpisodeLog

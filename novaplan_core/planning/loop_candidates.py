@@ -71,7 +71,7 @@ class CandidateStage(LoopBase):
             t = time.perf_counter()
             err = None
             try:
-                analyses[i] = analyze_rollout(r, obs, self.cfg)
+                analyses[i] = analyze_rollout(r, obs, self.cfg, segmenter=self.segmenter)
             except NovaPlanError as exc:
                 err = str(exc)
             scores[i] = self._refined(score_rollout(r, analyses[i], obs, blocks, error=err), r, analyses[i], obs)
@@ -167,7 +167,7 @@ class CandidateStage(LoopBase):
         r = cands.rollouts[k]
         err = None
         try:
-            cands.analyses[k] = analyze_rollout(r, obs, self.cfg)
+            cands.analyses[k] = analyze_rollout(r, obs, self.cfg, segmenter=self.segmenter)
         except NovaPlanError as exc:
             err = str(exc)
         if self.planner.ranks_candidates:

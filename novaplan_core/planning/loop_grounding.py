@@ -106,7 +106,7 @@ class GroundingStage(LoopBase):
             fps=self.cfg.planner.fps, rollout_id=chosen.rollout_id,
         )
         self._stage_s["regenerate_s"] = time.perf_counter() - t0
-        analysis = analyze_rollout(live, obs, self.cfg)
+        analysis = analyze_rollout(live, obs, self.cfg, segmenter=self.segmenter)
         self._write_selected(step, live, analysis)
         blocks = perceive_blocks(obs)
         target = perceive_track_object(obs, proposal.track_object, blocks)

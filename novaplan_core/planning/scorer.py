@@ -246,6 +246,9 @@ def score_rollout(
         path_source = "mask centroids"
     known = np.flatnonzero(np.isfinite(path_all).all(axis=1))
     path = path_all[known]
+    if len(path) == 0:  # a learned segmenter's masks may give no point of the object a position in any frame
+        return Score(rid, 0.0, False, f"target: the {tracked_colour} block has no measured position in any frame "
+                     f"({path_source})", "target")
     moved = float(np.linalg.norm(path[-1] - path[0]))
     # How far the object went, not only where it ended: a pour sets the can back, and re-seating a
     # wedged block lifts it and sets it down a centimetre away (the result checks judge the end).

@@ -75,11 +75,13 @@ class LoopSearchImaginer:
         cfg: frames, fps and the grounding settings (depth calibration and tracking of each rollout).
         make_data: ``make_data(qpos)`` -> an ``MjData`` at that scene state (the simulated model's input).
         on_rollout: called with each imagined rollout (progress for the console).
+        segmenter: masks of the tracked object (a ``Segmenter``); None: the palette.
     """
 
     def __init__(self, imaginer: Imaginer, cfg: NovaPlanConfig, make_data: Callable[[np.ndarray | None], Any],
-                 on_rollout: Callable[[int], None] | None = None):
+                 on_rollout: Callable[[int], None] | None = None, segmenter: Any = None):
         self.imaginer = imaginer
+        self.segmenter = segmenter
         self.cfg = cfg
         self.make_data = make_data
         self.on_rollout = on_rollout or (lambda n: None)
@@ -96,7 +98,7 @@ class LoopSearchImaginer:
             self.on_rollout(self.count)
             analysis, err = None, None
             try:
-                analysis = analyze_rollout(r, state.obs, self.cfg)
+                analysis = analyze_rollout(r, state.obs, self.cfg, segmenter=self.segmenter)
             except NovaPlanError as exc:
                 err = str(exc)
             qpos = None
@@ -130,11 +132,13 @@ def _tile(c: SearchCandidate[SearchState]) -> tuple[np.ndarray, np.ndarray, Rank
 
 def plan_strategic(planner: Planner, imaginer: Imaginer, cfg: NovaPlanConfig, obs: Observation,
                    model: mujoco.MjModel, data: mujoco.MjData, horizon: int, *, seed: int,
-                   on_rollout: Callable[[int], None] | None = None) -> tuple[BeamSearchResult[SearchState], GridRanker]:
+                   on_rollout: Callable[[int], None] | None = None,
+                   segmenter: Any = None) -> tuple[BeamSearchResult[SearchState], GridRanker]:
     """Algorithm 1 from the live observation: N_c beams, A actions each, K rollouts per action, ``horizon`` deep.
 
     Args:
         model, data: the scene and its live state (copied, never changed).
+        segmenter: masks of the tracked object in each rollout (``Segmenter``); None: the palette.
     Returns:
         The search result (plan and tree) and the ranker (its ``last_grid`` is the deepest depth's grid).
     """
@@ -146,7 +150,7 @@ def plan_strategic(planner: Planner, imaginer: Imaginer, cfg: NovaPlanConfig, ob
         mujoco.mj_forward(model, d)
         return d
 
-    search_imaginer = LoopSearchImaginer(imaginer, cfg, make_data, on_rollout)
+    search_imaginer = LoopSearchImaginer(imaginer, cfg, make_data, on_rollout, segmenter)
     ranker: GridRanker[SearchState] = GridRanker(planner, _tile)
     params = BeamSearchParams.strategic(cfg.planner, max(1, horizon), seed=seed)
     result: BeamSearchResult[SearchState] = beam_search(SearchState(obs, base_qpos), _StateProposer(planner),
