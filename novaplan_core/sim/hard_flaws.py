@@ -180,7 +180,7 @@ class HardFlaw:
                 grasp_pts[k] += self.params["gap_m"] * outward(k)
         elif self.name == "hand_through":
             n = self.params["frames"]
-            lo, hi = t_grasp + 2, max(t_grasp + 3, t_place - 1 - n)
+            lo, hi = t_grasp + 4, max(t_grasp + 5, t_place - 3 - n)
             k0 = int(round(lo + self.params["start_share"] * (hi - lo)))
             for k in range(k0, min(k0 + n, t_place)):
                 grasp_pts[k] -= (half_m + tip_m) * outward(k)
