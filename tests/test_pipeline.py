@@ -9,6 +9,7 @@ import pytest
 
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.planning.loop import EpisodeRunner
+from novaplan_core.recording_artifacts import read_grounding
 from novaplan_core.sim.tasks import make_task
 from novaplan_core.sim.tasks.block_stacking import is_on
 from novaplan_core.sim.world import SimWorld
@@ -91,7 +92,7 @@ def test_step_with_graspgen_backend_against_its_fake_server(tmp_path, monkeypatc
     from novaplan_core.backends.registry import make_grasp_proposer
     from tests.fakes.graspgen_fake import FakeGraspGenServer
 
-    with FakeGraspGenServer(lifetime_s=120.0) as server:
+    with FakeGraspGenServer(lifetime_s=900.0) as server:  # bounded; a loaded machine plans slowly
         monkeypatch.setenv("NOVAPLAN_GRASPGEN_ENDPOINT", server.endpoint)
         cfg = NovaPlanConfig()
         proposer = make_grasp_proposer("graspgen", cfg.grasp)
@@ -106,7 +107,15 @@ def test_step_with_graspgen_backend_against_its_fake_server(tmp_path, monkeypatc
     assert is_on(world, "blue", "red")
     log = [json.loads(line) for line in (runner.log.dir / "events.jsonl").read_text().splitlines()]
     grasp = next(e for e in log if e["kind"] == "grasp")
-    assert grasp["method"] in ("proposer", "top_down_fallback")
+    # one of GraspGen's grasps was used, not the top-down fallback for when every one of them is dropped
+    assert grasp["method"] == "proposer"
+    kept = read_grounding(runner.log.dir / "step_001")
+    assert kept is not None and len(kept.grasp_Ts_world_tcp) == infers[0]["topk_num_grasps"]
+    k = grasp["index"]
+    assert kept.grasp_removed_by[k] == ""  # it passed the collision, own-object and support filters
+    # the executed grasp is that candidate (at most turned half a turn about its approach for the wrist)
+    assert np.allclose(kept.chosen_T_world_tcp[:3, 3], kept.grasp_Ts_world_tcp[k][:3, 3], atol=1e-5)
+    assert np.allclose(kept.chosen_T_world_tcp[:3, 2], kept.grasp_Ts_world_tcp[k][:3, 2], atol=1e-5)
 
 
 def test_unknown_grasp_backend_is_a_clear_error():

@@ -15,6 +15,7 @@ from novaplan_core.perception.hand_frames import hand_track_from_frames
 from novaplan_core.planning.loop import EpisodeRunner
 from novaplan_core.sim.scene import camera_pose
 from novaplan_core.sim.tasks import make_task
+from novaplan_core.sim.tasks.block_stacking import is_on
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import AutoSupervisor
 from tests.fakes.robot_controller_fake import FakeRobotController
@@ -30,7 +31,7 @@ def test_each_validated_step_goes_to_the_external_robot_and_its_observation_come
 
     runner = EpisodeRunner(world, make_task("block_stacking", 0), AutoSupervisor(), NovaPlanConfig(),
                            runs_root=runs, seed=0, robot_factory=factory)
-    with FakeRobotController(runner.log.dir, size=(480, 640), lifetime_s=120.0) as robot_side:
+    with FakeRobotController(runner.log.dir, size=(480, 640), lifetime_s=900.0) as robot_side:
         res = runner.run(max_steps=1)
     assert not robot_side.errors
     assert len(robot_side.bundles) == 1
@@ -50,7 +51,12 @@ def test_each_validated_step_goes_to_the_external_robot_and_its_observation_come
     verified = next(e for e in events if e["kind"] == "verified")
     # the robot's picture shows no stacked blocks: the critic must say the step failed
     assert verified["success"] is False
-    assert res.steps_completed >= 0
+    # exactly the one validated step went out, and the twin ran it: on the twin's ground truth the blue block
+    # now rests on the red one, which the summary reports although the critic (shown the robot's empty table)
+    # failed the step
+    assert res.executed_steps == 1 and not res.success
+    assert res.steps_completed == 1 == verified["ground_truth_steps"]
+    assert is_on(world, "blue", "red")
 
 
 def test_robot_role_selection_validates_its_options(tmp_path):

@@ -76,16 +76,20 @@ class Bench:
             assert s["flaw"] == flaw
         return r
 
-    def centroids(self, r, mask_fn, state=None, min_px: int = 15) -> list:
-        """Per-frame world centroid of the masked pixels, from the video's depth calibrated on frame 0."""
+    def points(self, r, mask_fn, state=None) -> list[np.ndarray]:
+        """Per-frame world points (N_t, 3) of the masked pixels, from the video's depth calibrated on frame 0."""
         _, sensor = self.camera.render(state or self.world.copy_data())
         cal = calibrate_depth(r.depth[0], sensor, NovaPlanConfig().depth)
         depth = cal.apply(r.depth)
         out = []
         for t in range(len(r.frames)):
             pts, _ = depth_to_points(np.nan_to_num(depth[t]), K_RES, mask=mask_fn(r.frames[t]))
-            out.append(transform_points(self.scene.T_world_cam, pts).mean(axis=0) if len(pts) >= min_px else None)
+            out.append(transform_points(self.scene.T_world_cam, pts))
         return out
+
+    def centroids(self, r, mask_fn, state=None, min_px: int = 15) -> list:
+        """Per-frame world centroid of the masked pixels, from the video's depth calibrated on frame 0."""
+        return [P.mean(axis=0) if len(P) >= min_px else None for P in self.points(r, mask_fn, state)]
 
 
 def box_distance(model: mujoco.MjModel, body: str, pose7, point) -> float:
@@ -339,11 +343,20 @@ def test_open_drawer_slides_it_out_and_carries_what_is_inside(drawers):
 
 def test_block_goes_onto_a_cabinet_top(drawers):
     r = drawers.run("Place the blue block onto the top surface of the left drawer.", "blue block")
-    P = np.asarray(r.sidecar["object_positions_world"])
-    assert r.sidecar["target"] == "drawer_black"
-    assert np.linalg.norm(P[-1, :2] - BLACK_DRAWER.xy) < 0.01
-    assert P[-1, 2] == pytest.approx(BLACK_DRAWER.height + HALF, abs=1e-3)  # resting on the top
-    assert P[:, 2].max() > BLACK_DRAWER.height + HALF + 0.02  # carried over, not through, the cabinet
+    assert r.sidecar["target"] == "drawer_black"  # the action text was read as that cabinet
+    # measured in the video (blue pixels lifted with its depth, calibrated on the first frame), not taken
+    # from the simulator's script: the block ends on the cabinet's top, centred on it
+    P = drawers.points(r, lambda f: colour_mask(f, "blue"))
+    last = P[-1]
+    assert len(last) >= 30
+    z_top = np.percentile(last[:, 2], 95)  # its top face
+    assert z_top == pytest.approx(BLACK_DRAWER.height + BLOCK_SIZE, abs=0.008)
+    top_face = last[last[:, 2] > z_top - 0.006]  # (the side facing the camera would pull the centre toward it)
+    assert np.linalg.norm(np.median(top_face[:, :2], axis=0) - BLACK_DRAWER.xy) < 0.015
+    assert np.percentile(last[:, 2], 5) > BLACK_DRAWER.height - 0.008  # nothing of it below the top surface
+    # carried over the cabinet, not through it: on the way its top rises 2 cm above where it ends
+    tops = [np.percentile(p[:, 2], 95) for p in P if len(p) >= 30]
+    assert max(tops) > z_top + 0.02
 
 
 def test_pour_tilts_the_can_over_the_pot_and_sets_it_back(tabletop):
@@ -428,9 +441,15 @@ def test_tight_container_and_fmb_socket_seat_the_object(tabletop, fmb):
     r = fmb.run("Insert the purple U-shaped block into its socket on the red base.", "purple U-shaped block")
     base = next(p for p in fmb.scene.props.values() if isinstance(p, FmbBase))
     sx, sy = base.socket_xy("u")
-    last = np.asarray(r.sidecar["object_poses_world"]["u_purple"][-1])
-    assert np.linalg.norm(last[:2] - (np.array(base.xy) + [sx, sy])) < base.clearance
-    assert last[2] == pytest.approx(base.socket_bottom_z + PART_HEIGHT / 2, abs=1e-3)
+    # measured in the video, not from the script: the U's top face ends at the seated height, over its socket
+    P = fmb.points(r, lambda f: colour_mask(f, "purple"))
+    last = P[-1]
+    assert len(last) >= 30
+    z_top = np.percentile(last[:, 2], 95)
+    assert z_top == pytest.approx(base.socket_bottom_z + PART_HEIGHT, abs=0.006)
+    assert z_top < base.height + PART_HEIGHT - 0.5 * base.recess_depth  # sunk into the recess, not on the board
+    top_face = last[last[:, 2] > z_top - 0.005]
+    assert np.linalg.norm(np.median(top_face[:, :2], axis=0) - (np.array(base.xy) + [sx, sy])) < 0.02
 
 
 # ------------------------------------------------------------------ first-last-frame
