@@ -79,6 +79,10 @@ def test_recovery_approve_sends_the_moved_star_as_an_edit(server) -> None:
     panel.u.value, panel.v.value = 288.0, 222.0  # type: ignore[misc]  # viser types the setter via its props mixin
     assert panel.edits() == ["contact u/v 280/221 → 288/222"]
     assert panel.approve.label == "Approve edited recovery" and "288/222" in panel.rule.content
+    # The 3D marker follows the star: the world point seen at the new pixel.
+    expected = contact_point_world(_obs(), (288.0, 222.0))
+    assert panel._marker is not None and expected is not None
+    assert np.linalg.norm(np.asarray(panel._marker.position) - expected) < 1e-6
     panel.answer(_Event(), panel._approved)
     (d,) = sent
     assert d.action == "edit" and d.data["contact_px"] == [288.0, 222.0] and d.data["finger"] == "index"

@@ -31,8 +31,10 @@ MODES = ("grasp", "non_prehensile")
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 MARKER_NAME = "/recovery/contact"
 """Scene node of the contact's red sphere in the 3D view."""
-MARKER_RADIUS_M = 0.007
+MARKER_RADIUS_M = 0.009
 """Radius of that sphere, metres."""
+MARKER_LABEL = "★ contact"
+"""Text drawn on top of the scene at the contact (a red sphere on a red block is easy to miss)."""
 
 
 def pixel_from_ray(obs: Observation, ray_origin: np.ndarray, ray_direction: np.ndarray,
@@ -91,6 +93,7 @@ class RecoveryPanel(KindPanel):
         self._clicking = False
         self._baseline: dict[str, Any] = {}
         self._marker: Any = None
+        self._marker_label: Any = None
         gui = server.gui
         with self.panel_folder(gui, "Recovery"):
             self.info = gui.add_markdown("_No recovery pending._")
@@ -242,13 +245,18 @@ class RecoveryPanel(KindPanel):
         elif self._marker is None:
             self._marker = self._server.scene.add_icosphere(MARKER_NAME, radius=MARKER_RADIUS_M, color=STAR_RED,
                                                             position=point, cast_shadow=False)
+            self._marker_label = self._server.scene.add_label(f"{MARKER_NAME}_label", MARKER_LABEL, position=point,
+                                                              anchor="bottom-left", depth_test=False)
         else:
             self._marker.position = point
+            if self._marker_label is not None:
+                self._marker_label.position = point
 
     def _remove_marker(self) -> None:
-        if self._marker is not None:
-            self._marker.remove()
-            self._marker = None
+        for handle in (self._marker, self._marker_label):
+            if handle is not None:
+                handle.remove()
+        self._marker = self._marker_label = None
 
     def _edited(self) -> Decision | None:
         mode = str(self.mode.value)

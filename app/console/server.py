@@ -461,6 +461,7 @@ class ConsoleApp:
             panel.show_event(event)
         if event.kind == "observation":
             rollouts.new_step(event.step)
+            scene.clear_path()  # the last step's planned path is not this step's
             scene.show_observation(data["obs"])
             scene.sync_robot()
             if self._grasp_view is not None:
