@@ -16,6 +16,7 @@ import re
 import cv2
 import numpy as np
 
+from novaplan_core.perception.observation_pass import per_observation
 from novaplan_core.perception.scene_state import MIN_OBJECT_PIXELS, PerceivedObject, mask_points_world
 from novaplan_core.perception.segmentation import colour_mask, colour_of
 from novaplan_core.types import Observation
@@ -40,8 +41,10 @@ def can_mask(rgb: np.ndarray, colour: str) -> np.ndarray:
     return labels == k
 
 
+@per_observation
 def perceive_can(obs: Observation, name: str) -> PerceivedObject | None:
-    """The watering can called ``name`` (e.g. "cyan watering can") with its handle, or None when unseen."""
+    """The watering can called ``name`` (e.g. "cyan watering can") with its handle, or None when unseen
+    (once per observation, ``observation_pass``)."""
     mask = can_mask(obs.rgb, colour_of(name))
     n = int(mask.sum())
     core = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from novaplan_core.errors import PerceptionError
+from novaplan_core.perception.observation_pass import observed_colour_mask, per_observation
 from novaplan_core.perception.scene_state import mask_points_world
-from novaplan_core.perception.segmentation import colour_mask
 from novaplan_core.priors.fmb_kit import PART_BOXES, part_footprint
 from novaplan_core.types import Observation
 
@@ -170,13 +170,14 @@ def _u_yaw(cells_world: np.ndarray, centre: np.ndarray, yaw: float) -> float:
     return float(yaw + np.pi) if base_side > 0 else float(yaw)
 
 
+@per_observation
 def perceive_board(obs: Observation, colour: str) -> PerceivedBoard | None:
     """Locate the FMB board of ``colour`` and its sockets, or None when it is not seen.
 
     Raises:
         PerceptionError: unknown colour.
     """
-    pts = mask_points_world(obs, colour_mask(obs.rgb, colour), MIN_BOARD_POINTS)
+    pts = mask_points_world(obs, observed_colour_mask(obs, colour), MIN_BOARD_POINTS)
     if pts is None:
         return None
     med = np.median(pts, axis=0)
@@ -235,6 +236,7 @@ def _leg_pair(centres: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None
     return out
 
 
+@per_observation
 def perceive_part(obs: Observation, shape: str, colour: str) -> PerceivedPart | None:
     """Locate the FMB part of ``shape`` and ``colour``, or None when it is not seen.
 
@@ -243,7 +245,7 @@ def perceive_part(obs: Observation, shape: str, colour: str) -> PerceivedPart | 
     """
     if shape not in PART_HEIGHTS_M or shape == "block":
         raise PerceptionError(f"unknown FMB part shape {shape!r}; known: u, bar, arch")
-    pts = mask_points_world(obs, colour_mask(obs.rgb, colour), MIN_PART_POINTS)
+    pts = mask_points_world(obs, observed_colour_mask(obs, colour), MIN_PART_POINTS)
     if pts is None:
         return None
     med = np.median(pts, axis=0)

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from novaplan_core.errors import PerceptionError
+from novaplan_core.perception.observation_pass import observed_colour_mask, per_observation
 from novaplan_core.perception.scene_state import mask_points_world
 from novaplan_core.perception.segmentation import (
     HSV_RANGES,
@@ -148,8 +149,10 @@ def receptacle_kind(name: str) -> str | None:
     return next((w for w in words if w in KINDS), None)
 
 
+@per_observation
 def perceive_receptacle(obs: Observation, name: str) -> PerceivedReceptacle | None:
-    """Locate the container or slot called ``name`` (e.g. "red cup", "blue slot"), or None if unseen.
+    """Locate the container or slot called ``name`` (e.g. "red cup", "blue slot"), or None if unseen
+    (once per observation, ``observation_pass``).
 
     Raises:
         PerceptionError: ``name`` names no colour or no receptacle kind.
@@ -158,7 +161,7 @@ def perceive_receptacle(obs: Observation, name: str) -> PerceivedReceptacle | No
     if kind is None:
         raise PerceptionError(f"{name!r} names no receptacle; expected one of {list(KINDS)}")
     colour = colour_of(name)
-    mask = colour_mask(obs.rgb, colour) if kind == "slot" else pastel_mask(obs.rgb, colour)
+    mask = observed_colour_mask(obs, colour) if kind == "slot" else pastel_mask(obs.rgb, colour)
     if colour in PROP_HSV_RANGES:
         mask = low_prop_mask(obs, mask)
     pts = mask_points_world(obs, mask, MIN_PROP_PIXELS)

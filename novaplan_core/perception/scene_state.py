@@ -6,8 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from novaplan_core.perception.observation_pass import observed, observed_colour_mask, per_observation
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
-from novaplan_core.perception.segmentation import HSV_RANGES, colour_mask
+from novaplan_core.perception.segmentation import HSV_RANGES
 from novaplan_core.types import Observation
 
 MIN_OBJECT_PIXELS = 40
@@ -41,9 +42,10 @@ def mask_points_world(obs: Observation, mask: np.ndarray, min_points: int) -> np
     return transform_points(obs.T_world_cam, pts_cam)
 
 
+@per_observation
 def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject | None:
-    """Locate the object of the given colour, or None when it is not visible."""
-    mask = colour_mask(obs.rgb, colour)
+    """Locate the object of the given colour, or None when it is not visible (once per observation)."""
+    mask = observed_colour_mask(obs, colour)
     n = int(mask.sum())
     pts = mask_points_world(obs, mask, MIN_OBJECT_PIXELS)
     if pts is None:
@@ -59,7 +61,12 @@ def perceive_object(obs: Observation, name: str, colour: str) -> PerceivedObject
 
 
 def perceive_blocks(obs: Observation) -> dict[str, PerceivedObject]:
-    """All coloured blocks that are visible, keyed by colour."""
+    """All coloured blocks that are visible, keyed by colour: perceived once per observation
+    (``observation_pass``); each call returns a fresh dict of the shared perceived blocks."""
+    return dict(observed(obs, "perceive_blocks", lambda: _perceive_blocks(obs)))
+
+
+def _perceive_blocks(obs: Observation) -> dict[str, PerceivedObject]:
     out = {}
     for colour in HSV_RANGES:
         obj = perceive_object(obs, f"{colour} block", colour)

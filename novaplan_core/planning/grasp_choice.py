@@ -17,9 +17,10 @@ from novaplan_core.grasping.selection import GraspSelection, select_grasp
 from novaplan_core.grasping.top_grasp import Grasp, top_down_grasp
 from novaplan_core.perception.can import is_can
 from novaplan_core.perception.fmb import FLAT_SPREAD_M, perceive_part
+from novaplan_core.perception.observation_pass import observed_colour_mask
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.scene_state import PerceivedObject
-from novaplan_core.perception.segmentation import colour_mask, colour_of
+from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning.grounding import GRIPPER_OPEN
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import plan_joint_trajectory
@@ -51,7 +52,7 @@ class GraspChoice:
 
 def scene_points_without(obs: Observation, obj: PerceivedObject, stride: int = 2) -> np.ndarray:
     """(M, 3) world points of the observation near the object, minus the object's own pixels."""
-    mask = ~colour_mask(obs.rgb, colour_of(obj.name))
+    mask = ~observed_colour_mask(obs, colour_of(obj.name))
     pts, _ = depth_to_points(obs.depth, obs.intrinsics, mask=mask, stride=stride)
     pts = transform_points(obs.T_world_cam, pts)
     return pts[np.linalg.norm(pts - obj.centroid, axis=1) < SCENE_RADIUS_M]
