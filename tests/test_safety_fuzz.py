@@ -30,7 +30,9 @@ def _refused_as_expected(case_index: int, kind: str | None, seed: int) -> None:
     kin, cases = _setup()
     case = cases[case_index % len(cases)]
     c = corrupt(case, np.random.default_rng(seed), kind=kind, kin=kin)
-    rep = check_motion(kin, c.traj, MOTION, SAFETY, case.collision, collide_when_refused=False)
+    # the collision check runs on every trajectory; skipping it once refused only saves time, except where
+    # the collision is what the corruption is about
+    rep = check_motion(kin, c.traj, MOTION, SAFETY, case.collision, collide_when_refused="collision" in c.expected)
     assert not rep.ok, f"{case.name}: {c.kind}: {c.detail} was accepted"
     kinds = {v.kind for v in rep.details}
     assert kinds & c.expected, f"{case.name}: {c.kind}: {c.detail}: refused as {sorted(kinds)}, expected {set(c.expected)}"

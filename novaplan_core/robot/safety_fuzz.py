@@ -238,7 +238,8 @@ def run_fuzz(kin: Fr3Kinematics, cases: Sequence[FuzzCase], motion: MotionConfig
     for i in range(n):
         case = cases[i % len(cases)]
         c = corrupt(case, rng, kin=kin)
-        rep = check_motion(kin, c.traj, motion, safety, case.collision, collide_when_refused=False)
+        rep = check_motion(kin, c.traj, motion, safety, case.collision,
+                           collide_when_refused="collision" in c.expected)
         counts = by_kind.setdefault(c.kind, [0, 0])
         counts[0] += 1
         if rep.ok:
