@@ -8,7 +8,8 @@
   minus the table band, minus what lies within ``robot_filter_m`` of the robot's own geometry at the
   observed joint angles, minus what lies within ``grasped_exclusion_m`` of the grasped object's
   points. Points of the support (what the object is set on: a block, a cup, a slot, a board) are
-  kept apart: the robot may press ``support_margin_m`` into them, the held object may touch them.
+  kept apart: they may lie up to ``support_margin_m`` inside the robot's geometry (placing presses
+  the jaws onto the support), and the held object may touch them (that contact is the goal).
 - the **held object**: its perceived points, carried with the grasp (``T_tcp_obj`` from the grasp
   pose), present while the jaws are closed. Each must keep ``held_clearance_m`` from every other
   perceived point and stay above the table top (less the depth it rested at, plus
@@ -26,8 +27,12 @@ geom's bounding radius (``RobotGeometry.motion_bound``). Every margin used here 
 minus the allowed value) is 1-Lipschitz in that motion, so an interval whose end margins m_k,
 m_k+1 satisfy (m_k + m_k+1 - delta) / 2 >= 0 is collision-free over its whole length. An interval
 that does not is halved (at most ``max_subdivisions`` times, the midpoints checked like samples);
-one still uncertified is refused. What is not seen (the far side of an object) is not in the world:
-a limit of any single-view model, stated here rather than hidden.
+one still uncertified is refused.
+
+Limits, stated rather than hidden: what is not seen (the far side of an object) is not in the world;
+the perceived points are a surface, so how deep they lie inside a robot part is at most that part's
+half thickness (a thin finger pushed into the support is not bounded by ``support_margin_m``, the
+housing is); a held object's penetration into the support is not measured at all.
 
 ``MjSceneCollisionModel`` checks against a compiled MuJoCo scene with every object where a state
 says it is: a model of the cell as a simulator knows it, for tests and evaluators, never for a
