@@ -227,12 +227,6 @@ FR3_JOINT_JERK_LIMITS: tuple[float, ...] = (5000.0,) * 7
 """FR3 joint jerk limits (Franka "Limits for Franka Research 3"), rad/s^3, joints 1-7."""
 
 
-FR3_JOINT_ACCELERATION_LIMITS: tuple[float, ...] = (10.0,) * 7
-"""FR3 joint acceleration limits (Franka "Limits for Franka Research 3"), rad/s^2, joints 1-7."""
-FR3_JOINT_JERK_LIMITS: tuple[float, ...] = (5000.0,) * 7
-"""FR3 joint jerk limits (Franka "Limits for Franka Research 3"), rad/s^3, joints 1-7."""
-
-
 @dataclass(frozen=True)
 class MotionConfig:
     """Robot motion generation and execution."""
@@ -301,65 +295,8 @@ class SafetyConfig:
     held_table_tolerance_m: float = 0.001
     """A held object's points may go this far below the table top (beyond where they rested), metres."""
     support_margin_m: float = 0.008
-    """The robot may press this far into the support's points (placing on it), metres; the held object's
-    contact with the support is the goal and is not a collision."""
-    max_subdivisions: int = 6
-    """Halvings of a sample interval whose clearance the endpoints do not certify (then refused)."""
-
-    def __post_init__(self) -> None:
-        for name in ("joint_acceleration_limits", "joint_jerk_limits"):
-            v = getattr(self, name)
-            if len(v) != 7 or not all(x > 0 for x in v):
-                raise ConfigError(f"SafetyConfig.{name}={v!r}; expected 7 positive values (joints 1-7)")
-        if self.cloud_stride_px < 1:
-            raise ConfigError(f"SafetyConfig.cloud_stride_px={self.cloud_stride_px}; allowed: >= 1")
-        _check_range("SafetyConfig.max_subdivisions", self.max_subdivisions, 0, 16)
-        for f in self.fixtures:
-            if len(f) != 6 or min(f[3:]) <= 0:
-                raise ConfigError(f"SafetyConfig.fixtures entry {f!r}; expected (cx, cy, cz, hx, hy, hz), halves > 0")
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """The pre-execution safety check: FR3 derivative limits and the collision world.
-
-    The collision world is the static cell declared here (the table top and fixture boxes, robot base
-    frame) plus what the current observation perceives (``robot/collision_model.py``).
-    """
-
-    joint_acceleration_limits: tuple[float, ...] = FR3_JOINT_ACCELERATION_LIMITS
-    """Largest |qdd| per joint, rad/s^2 (finite differences of qd between samples)."""
-    joint_jerk_limits: tuple[float, ...] = FR3_JOINT_JERK_LIMITS
-    """Largest |qddd| per joint, rad/s^3 (finite differences of the interval accelerations)."""
-    qd_consistency_rad: float = 5e-4
-    """Largest |dq - dt (qd_k + qd_k+1) / 2| per joint and interval: qd must integrate to q, rad."""
-    tcp_pose_tolerance_m: float = 1e-3
-    """``Ts_world_tcp`` may differ from FK(q) by this (position; rotation in rad x 1), metres."""
-    table_top_z_m: float = 0.0
-    """Height of the table top (static cell), robot base frame, metres."""
-    table_min_xy: tuple[float, float] = (-0.30, -0.80)
-    """Lower (x, y) corner of the table top, metres."""
-    table_max_xy: tuple[float, float] = (1.20, 0.80)
-    """Upper (x, y) corner of the table top, metres."""
-    fixtures: tuple[tuple[float, float, float, float, float, float], ...] = ()
-    """Static fixture boxes of the cell as (cx, cy, cz, hx, hy, hz) centre and half extents, metres."""
-    cloud_stride_px: int = 2
-    """Pixel stride of the observation's depth when it is turned into the collision cloud."""
-    table_band_m: float = 0.006
-    """Perceived points below table_top_z_m + this are the table (modelled as the static box), metres."""
-    robot_filter_m: float = 0.02
-    """Perceived points this close to the robot's own geometry at the observed q are the robot, metres."""
-    grasped_exclusion_m: float = 0.008
-    """Perceived points this close to the grasped object's points belong to it (excluded), metres."""
-    clearance_m: float = 0.0
-    """Smallest allowed distance between the robot's geometry and a perceived point or the table, metres."""
-    held_clearance_m: float = 0.002
-    """Smallest allowed distance between a held object's perceived point and another perceived point, metres."""
-    held_table_tolerance_m: float = 0.001
-    """A held object's points may go this far below the table top (beyond where they rested), metres."""
-    support_margin_m: float = 0.008
-    """The robot may press this far into the support's points (placing on it), metres; the held object's
-    contact with the support is the goal and is not a collision."""
+    """The support's points (what the object is placed on) may lie this deep inside the robot's geometry,
+    metres; the held object's contact with the support is the goal and is not a collision."""
     max_subdivisions: int = 6
     """Halvings of a sample interval whose clearance the endpoints do not certify (then refused)."""
 
@@ -387,7 +324,6 @@ class NovaPlanConfig:
     grasp: GraspConfig = field(default_factory=GraspConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def to_dict(self) -> dict:
