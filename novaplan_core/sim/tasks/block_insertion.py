@@ -10,6 +10,7 @@ from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local,
 from novaplan_core.sim.tasks.predicates import block_in_slot
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 BLOCK = "block_red"
 """The block to insert. The slot base is blue (inside the blue block mask), so the block is red."""
@@ -32,11 +33,7 @@ class BlockInsertion(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "Pick up the red block and insert it all the way into the square slot of the blue base. "
-            "The slot leaves only a few millimetres of play: turn the block square to the slot and lower "
-            "it straight down."
-        )
+        self.goal = declared(self.name).goal
         proto = SlotBase("blue", (0.0, 0.0))
         at = place([Item(SLOT, footprint_local(proto), *SLOT_REGION, (-SLOT_YAW_DEG, SLOT_YAW_DEG)),
                     Item(BLOCK, footprint_local("block"), *TABLE_BOUNDS, (-BLOCK_YAW_DEG, BLOCK_YAW_DEG),

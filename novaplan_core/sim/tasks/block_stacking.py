@@ -6,6 +6,7 @@ import numpy as np
 
 from novaplan_core.sim.scene import BLOCK_SIZE
 from novaplan_core.sim.world import SimWorld, random_block_layout
+from novaplan_core.tasks import declared
 
 ORDER = ("red", "blue", "green", "yellow")
 """Bottom to top."""
@@ -32,10 +33,7 @@ class BlockStacking:
 
     def __init__(self, seed: int):
         self.seed = seed
-        self.goal = (
-            "Stack the blocks into a four-layer tower: the red block at the bottom, "
-            "then the blue block, then the green block, and the yellow block on top."
-        )
+        self.goal = declared(self.name).goal
 
     def layout(self) -> dict[str, np.ndarray]:
         rng = np.random.default_rng(10_000 + self.seed)

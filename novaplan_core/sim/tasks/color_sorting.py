@@ -10,6 +10,7 @@ from novaplan_core.sim.tasks.layouts import Item, footprint_local, place, pose
 from novaplan_core.sim.tasks.predicates import block_in_container
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 ORDER = ("red", "blue", "yellow")
 """The order the blocks are sorted in (the goal says so); the tight yellow cup comes last."""
@@ -32,12 +33,7 @@ class ColorSorting(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "Sort the blocks by colour into the matching containers: first put the red block into the red "
-            "container, then the blue block into the blue container, and last the yellow block into the "
-            "yellow container. The yellow container is a tight fit: turn the yellow block square to it "
-            "before lowering it in."
-        )
+        self.goal = declared(self.name).goal
         protos = {c: Container.tight(c, (0.0, 0.0)) if c == "yellow" else Container(c, (0.0, 0.0)) for c in ORDER}
         items = [Item(p.name, footprint_local(p), *CUP_REGION, (-CUP_YAW_DEG, CUP_YAW_DEG)) for p in protos.values()]
         items += [Item(f"block_{c}", footprint_local("block"), *BLOCK_REGION, (-BLOCK_YAW_DEG, BLOCK_YAW_DEG),

@@ -22,6 +22,7 @@ from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local,
 from novaplan_core.sim.tasks.predicates import bar_across_u, part_seated
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 BASE = "fmb_base_red"
 """The board (red: inside the red block mask, so no red block)."""
@@ -47,11 +48,7 @@ class FmbAssembly(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "Assemble the parts on the red board in this order: first insert the purple U-shaped part into "
-            "its U-shaped socket, then lay the yellow bar across the two arms of the U so that it rests on "
-            "them, and finally insert the green arch into its arch-shaped socket."
-        )
+        self.goal = declared(self.name).goal
         board = FmbBase("red", (0.0, 0.0))
         parts = [FmbPart("u", "purple", (0.0, 0.0)), FmbPart("bar", "yellow", (0.0, 0.0)),
                  FmbPart("arch", "green", (0.0, 0.0))]

@@ -24,6 +24,7 @@ from novaplan_core.sim.tasks.layouts import Item, footprint_local, place, pose
 from novaplan_core.sim.tasks.predicates import block_in_container, drawer_open
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 SEARCH_ORDER = ("black", "green")
 """Drawer handle colours in the order the goal says to search them. The green handle is inside the
@@ -59,11 +60,7 @@ class HiddenObjectSearch(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "A red block is hidden in one of the two closed drawers. Open the drawer with the black handle "
-            "first and look inside; if the red block is not there, open the drawer with the green handle. "
-            "Then take the red block out of the drawer and put it into the white cup."
-        )
+        self.goal = declared(self.name).goal
         black_side = float(rng.choice([-1.0, 1.0]))
         sides = {"black": black_side, "green": -black_side}
         self.hidden_in = f"drawer_{SEARCH_ORDER[int(rng.integers(2))]}"

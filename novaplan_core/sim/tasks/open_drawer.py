@@ -10,6 +10,7 @@ from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local,
 from novaplan_core.sim.tasks.predicates import DRAWER_OPEN_FRACTION, drawer_open
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 DRAWER = "drawer_green"
 """The drawer to open."""
@@ -34,10 +35,7 @@ class OpenDrawer(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "Grasp the green handle of the drawer and pull the drawer straight out until it is almost fully "
-            "open."
-        )
+        self.goal = declared(self.name).goal
         side = float(rng.choice([-1.0, 1.0]))
         proto = DrawerUnit("green", (0.0, 0.0), yaw_deg=90.0 * side)
         y = (min(-side * a for a in DRAWER_BACK_Y), max(-side * a for a in DRAWER_BACK_Y))

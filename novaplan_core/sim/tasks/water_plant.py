@@ -21,6 +21,7 @@ from novaplan_core.sim.tasks.layouts import TABLE_BOUNDS, Item, footprint_local,
 from novaplan_core.sim.tasks.predicates import POT_WALL_M, can_pouring, prop_spec, spout_tip, upright_on_table
 from novaplan_core.sim.tasks.scene_task import PropTask, task_rng
 from novaplan_core.sim.world import SimWorld
+from novaplan_core.tasks import declared
 
 CAN = "can_cyan"
 """The watering can."""
@@ -45,11 +46,7 @@ class WaterPlant(PropTask):
     def __init__(self, seed: int):
         rng = task_rng(self.name, seed)
         self.seed = seed
-        self.goal = (
-            "Water the plant: pick up the cyan watering can by its handle, carry it over the white plant pot, "
-            "tilt it so that water pours from the spout onto the plant, then set the can back down upright on "
-            "the table."
-        )
+        self.goal = declared(self.name).goal
         s = float(rng.choice([-1.0, 1.0]))  # the can's side; the pot stands on the other
         can, pot = WateringCan("cyan", (0.0, 0.0), yaw_deg=-90.0 * s), PlantPot("white", (0.0, 0.0))
         at = place([
