@@ -220,6 +220,9 @@ def test_approve_sends_the_star_moved_by_a_click_in_3d(demo: Demo) -> None:
     approve = demo.button("Approve edited recovery")
     demo.wait(lambda: demo.in_view(approve), "'Approve edited recovery' in view")
     page.screenshot(path=str(demo.shots / "recovery_edited.png"))
+    full_view = page.get_by_text("Full view (white box", exact=False).first
+    full_view.scroll_into_view_if_needed(timeout=UI_CEILING_MS)
+    page.screenshot(path=str(demo.shots / "recovery_full_view.png"))
     approve.click(timeout=UI_CEILING_MS)
     demo.wait(lambda: app.session.pending is not request, "the recovery answer to be taken")
 
