@@ -145,6 +145,8 @@ def test_a_prompt_matching_nothing_is_an_empty_result(ckpts, rollout):
     tracked = blind.track(r.frames[:5], "purple giraffe")
     assert len(tracked) == 0 and tracked.masks.shape == (5, 0, H, W)
     assert not blind.masks(r.frames[:5], "purple giraffe").any()
+    strict_video = Sam3Segmenter(ckpts["sam3_video"], strict)  # tracks start, none scores 1: all dropped
+    assert len(strict_video.track(r.frames[:3], "purple giraffe")) == 0
 
 
 def test_the_model_is_loaded_once_and_reused(ckpts):

@@ -256,7 +256,11 @@ class Sam3Segmenter:
         return out
 
     def track(self, frames: np.ndarray, prompt: str) -> TrackedMasks:
-        """Instances of ``prompt`` followed through (T, H, W, 3) uint8 frames, best ``MAX_TRACKS`` tracks kept."""
+        """Instances of ``prompt`` followed through (T, H, W, 3) uint8 frames, best ``MAX_TRACKS`` tracks kept.
+
+        A track is kept when its best detection score reaches ``sam3_score_threshold`` (the video model
+        also applies its checkpoint's own detection and new-track thresholds).
+        """
         _check_images(frames, "Sam3Segmenter.track")
         if not prompt.strip():
             raise PerceptionError("Sam3Segmenter.track needs a non-empty text prompt")
@@ -307,7 +311,8 @@ class Sam3Segmenter:
             ts = sorted(low[oid])
             up = self._upsample(torch.stack([low[oid][t] for t in ts]), (H, W))
             masks[ts, j] = up
-        keep = [j for j in range(len(ids_sorted)) if masks[:, j].any()]
+        thr = self.cfg.sam3_score_threshold  # the tracker starts tracks by its own thresholds; ours applies on top
+        keep = [j for j in range(len(ids_sorted)) if masks[:, j].any() and best[ids_sorted[j]] >= thr]
         return TrackedMasks(prompt=prompt, object_ids=np.array([ids_sorted[j] for j in keep], np.int64),
                             scores=np.array([best[ids_sorted[j]] for j in keep], np.float32), masks=masks[:, keep])
 
