@@ -256,7 +256,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         if args.repeats < 5 or args.groups < 1:
             raise NovaPlanError(f"--repeats={args.repeats} (>= 5) and --groups={args.groups} (>= 1) are required")
-        result = run_world_benchmark(repeats=args.repeats, groups=args.groups, seed=args.seed, progress=_progress)
+        result = run_world_benchmark(repeats=args.repeats, groups=args.groups, seed=args.seed, progress=_progress,
+                                     flaws=args.flaws)
     elif args.suite == "console":
         from app.bench_console import ConsoleBenchConfig, run_console_benchmark
 
@@ -408,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_flags(bench)
     bench.add_argument("--seed", type=int, default=0, help="seed of the scene and the rollout")
     bench.add_argument("--groups", type=int, default=100, help="world: groups of 8 rollouts for precision@1 (default 100)")
+    bench.add_argument("--flaws", choices=["default", "hard"], default="default",
+                       help="world: the simulated video model's failure-mode mix: the gross modes (default) or the "
+                            "subtle ones the scorer must also catch (hard)")
     bench.add_argument("--trials", type=int, default=3, help="tasks: episodes per task (default 3)")
     bench.add_argument("--tasks", default=None, help="tasks: comma-separated subset of the suite (default: all)")
     bench.add_argument("--file", default=None,

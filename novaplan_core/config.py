@@ -83,6 +83,50 @@ class ObjectFlowConfig:
 
 
 @dataclass(frozen=True)
+class SubtleChecksConfig:
+    """Thresholds of the rollout scorer's checks for subtle video-model failures (``planning/scorer.py``).
+
+    Each reads the rollout's pixels and calibrated depth only (``perception/rollout_checks.py``
+    says what and how); the margins over clean rollouts were measured at 320x240.
+    """
+
+    stack_tolerance_m: float = 0.01
+    """A block set onto a block may end at most this far across the table from the block below (their side
+    faces either side of the joint, last frame), metres: clean stacks are set within 3 mm (s.d., per axis)."""
+    rest_drift_max_m: float = 0.006
+    """Once no hand is near it, the object may shift at most this (its visible-surface centroid across the
+    trailing hand-free frames, horizontal), metres: it rests; clean <= 1 mm."""
+    hand_slip_m: float = 0.02
+    """During the carry the hand (median of its skin points) keeps its offset from the held object within this
+    of the carry's median offset, metres: clean <= 1.2 cm; a hand passing into the object moves >= 3.4 cm."""
+    hand_slip_frames: int = 2
+    """Fewest carry frames beyond hand_slip_m that make the hand pass through the object."""
+    grip_gap_max_m: float = 0.024
+    """While the object is lifted, the lower quartile over carry frames of the gap between its visible surface
+    and the nearest visible skin (GRIP_GAP_RANK-th nearest point) may be at most this, metres."""
+    tilt_max_deg: float = 5.0
+    """A block that started flat may end with its top face turned at most this from its first-frame top face
+    (both read in the video's own depth), degrees; a block landing tilted 8-15 degrees rests on an edge."""
+    shape_error_max_m: float = 0.0012
+    """RMS shape error of the generated first-frame depth on the tracked object against the live sensor depth
+    (after the affine calibration, a fitted plane removed, smoothed) may be at most this, metres: clean
+    <= 0.5 mm, a surface bent by 1.5-3 cm >= 2 mm."""
+    end_skin_max_m2: float = 2e-4
+    """Skin within 1.5 cm of the object in the last frame at least this large (2 cm^2) hides its end pose:
+    the rollout cannot show where it ends, square metres at the object's depth."""
+
+    def __post_init__(self) -> None:
+        for name in ("stack_tolerance_m", "rest_drift_max_m", "hand_slip_m", "grip_gap_max_m", "tilt_max_deg",
+                     "shape_error_max_m", "end_skin_max_m2"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise ConfigError(f"SubtleChecksConfig.{name}={v!r} must be a positive number")
+        n = self.hand_slip_frames
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"SubtleChecksConfig.hand_slip_frames={n!r} must be an int >= 1")
+
+
+@dataclass(frozen=True)
 class SwitchConfig:
     """Object-flow / hand-flow switching (contract section 6)."""
 

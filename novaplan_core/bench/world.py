@@ -5,8 +5,11 @@ failure-mode mix, at 320x240 and 640x480. Precision: over seeded groups of 8
 rollouts (each group a fresh layout), how often the geometric scorer's top-ranked
 rollout is clean, among groups that contain a clean one. The confusion reports, per
 failure mode (and "clean"), how many rollouts were drawn, how often one ranked first
-in such a group, how many passed the rubric and their mean score. Flaw labels come
-from the rollouts' sidecars, which only this measurement reads, never the scorer.
+in such a group, how many passed the rubric (and the share), and their mean score. Flaw
+labels come from the rollouts' sidecars, which only this measurement reads, never the scorer.
+
+``flaws`` picks the failure-mode mix: "default" (the gross modes of ``sim.flaws``) or
+"hard" (the subtle modes of ``sim.hard_flaws``, which the scorer must see as well).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from novaplan_core.perception.scene_state import perceive_blocks
 from novaplan_core.planning.rule_planner import action_text
 from novaplan_core.planning.scorer import score_rollout
 from novaplan_core.sim.flaws import FlawRates
+from novaplan_core.sim.hard_flaws import FLAW_MIXES
 from novaplan_core.sim.tasks.block_stacking import BlockStacking
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.sim.world import SimWorld
@@ -126,6 +130,7 @@ def confusion(rows: Sequence[ScoredRollout], names: Sequence[str]) -> dict[str, 
             "n": len(mine),
             "ranked_first": sum(f.flaw == name for f in firsts),
             "passed": sum(r.success for r in mine),
+            "pass_rate": round(sum(r.success for r in mine) / len(mine), 3) if mine else None,
             "mean_score": round(sum(r.score for r in mine) / len(mine), 3) if mine else None,
         }
     return out
@@ -133,16 +138,22 @@ def confusion(rows: Sequence[ScoredRollout], names: Sequence[str]) -> dict[str, 
 
 def run_world_benchmark(
     repeats: int = 5, groups: int = 100, seed: int = 0, precision_resolution: tuple[int, int] = (320, 240),
-    progress: Callable[[str], None] | None = None,
+    progress: Callable[[str], None] | None = None, flaws: str = "default",
 ) -> dict:
-    """Time rollout generation at both sizes and measure precision@1 over ``groups`` groups of 8."""
+    """Time rollout generation at both sizes and measure precision@1 over ``groups`` groups of 8.
+
+    ``flaws``: the failure-mode mix, a key of ``sim.hard_flaws.FLAW_MIXES`` ("default" or "hard").
+    """
+    if flaws not in FLAW_MIXES:
+        raise ConfigError(f"flaws={flaws!r} is not a failure-mode mix; known: {sorted(FLAW_MIXES)}")
+    rates = FLAW_MIXES[flaws]()
     say = progress or (lambda _m: None)
     world = SimWorld(seed)
     world.reset(seed, BlockStacking(seed).layout())
     state = world.copy_data()
     out: dict = {"repeats": repeats, "groups": groups, "seed": seed, "frames": 41, "rollouts_per_group": GROUP}
     for w, h in ((320, 240), (640, 480)):
-        video = SimVideoModel(world, resolution=(w, h))
+        video = SimVideoModel(world, rates, resolution=(w, h))
         say(f"generating 8 x 41 frames at {w}x{h}")
 
         def batch(video: SimVideoModel = video) -> None:
@@ -151,7 +162,7 @@ def run_world_benchmark(
 
         out[f"rollouts_8x41_{w}x{h}_s"], _ = median_seconds(batch, repeats, warmup=0)
 
-    prec = scorer_precision(groups, seed, precision_resolution, world=world, progress=say)
+    prec = scorer_precision(groups, seed, precision_resolution, flaw_rates=rates, world=world, progress=say)
     conf = prec["confusion"]
     out["scorer_precision_at_1"] = prec["precision_at_1"]
     out["precision_groups_with_a_clean_rollout"] = prec["groups_with_a_clean_rollout"]
@@ -159,6 +170,7 @@ def run_world_benchmark(
     out["top1_by_flaw"] = {("None" if k == CLEAN else k): v["ranked_first"] for k, v in conf.items() if v["ranked_first"]}
     out["flaws_drawn"] = {("None" if k == CLEAN else k): v["n"] for k, v in conf.items() if v["n"]}
     out["precision_resolution"] = list(precision_resolution)
+    out["flaws"] = flaws
     out["targets"] = TARGETS
     out["targets_met"] = {k: out[k] <= v for k, v in TARGETS.items()}
     return out

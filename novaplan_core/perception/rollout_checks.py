@@ -111,6 +111,15 @@ def visible_share(areas: np.ndarray, path: np.ndarray, idx: np.ndarray, T_world_
     return float(np.median(areas[idx] / expected))
 
 
+def visible_ratios(areas: np.ndarray, path: np.ndarray, idx: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """Per frame of ``idx``, the object's mask area over the area it would show unoccluded (see ``visible_share``)."""
+    if len(idx) == 0 or areas[0] <= 0:
+        return np.ones(len(idx))
+    T_cam_world = np.linalg.inv(T_world_cam)
+    z = path @ T_cam_world[2, :3] + T_cam_world[2, 3]
+    return areas[idx] / (areas[0] * (z[0] / np.maximum(z[idx], 1e-3)) ** 2)
+
+
 HANDLED_CONTACT_RADIUS_M = 0.05
 """Contact radius for objects held by a handle (a watering can): the hand grips a part of another
 colour, up to this far from the coloured body, metres."""
@@ -327,3 +336,266 @@ def appearance_breaks(
         if c is not None and c < APPEARANCE_BREAK:
             out.append((int(t), round(c, 3)))
     return out
+
+
+# ------------------------------------------------------------------ subtle failures
+# Thresholds are in ``config.SubtleChecksConfig``; these functions only measure.
+
+SUBTLE_ERODE_PX = 1
+"""Masks (object and skin) are shrunk by this many pixels before their depth is read: generated depth is
+smeared across silhouettes (flying pixels) for about that far."""
+GRIP_GAP_RANK = 10
+"""The grip gap of a frame is the distance from the object to its this-many-th nearest visible skin point
+(the nearest few can be flying pixels smeared between finger and object)."""
+HAND_NEAR_M = 0.03
+"""Skin within this distance of the object's silhouette (metres at its depth) means a hand is at it."""
+HAND_NEAR_MIN_PX = 3
+"""Fewer skin pixels than this near the object count as no hand at it."""
+END_SKIN_BAND_M = 0.015
+"""Band around the last frame's object mask in which skin counts as covering it, metres at its depth."""
+FACE_NORMAL_STEP_PX = 2
+"""Half baseline of the central differences that give per-pixel surface normals, pixels."""
+FACE_UP_DEG = 35.0
+"""Surface normals within this of the world vertical belong to an object's top face."""
+FACE_MIN_PX = 8
+"""Fewest upward-facing pixels for a face normal."""
+
+
+def _eroded(mask: np.ndarray, px: int = SUBTLE_ERODE_PX) -> np.ndarray:
+    if px <= 0:
+        return mask
+    return cv2.erode(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
+
+
+def _points_grid(depth: np.ndarray, K) -> np.ndarray:
+    """(H, W, 3) camera-frame point of every pixel of ``depth`` (metres; NaN where depth is not > 0)."""
+    H, W = depth.shape
+    v, u = np.mgrid[:H, :W]
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float64)
+    return np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
+
+
+def _world(P_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    return P_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def hand_near_frames(frames: np.ndarray, masks: np.ndarray, px_per_m: float) -> np.ndarray:
+    """(T,) bool: skin lies within HAND_NEAR_M of the object's silhouette (a hand is at the object).
+
+    Args:
+        frames: (T, H, W, 3) uint8 RGB video; masks: (T, H, W) bool object masks.
+        px_per_m: image scale at the object's depth, pixels per metre.
+    """
+    _check_scale(px_per_m)
+    _check_video(frames, masks)
+    r = max(1, int(round(HAND_NEAR_M * px_per_m)))
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    out = np.zeros(len(frames), dtype=bool)
+    for t in range(len(frames)):
+        if masks[t].any():
+            band = cv2.dilate(masks[t].astype(np.uint8), kernel) > 0
+            out[t] = int((skin_mask(frames[t]) & band).sum()) >= HAND_NEAR_MIN_PX
+    return out
+
+
+def rest_drift(centroids: list[np.ndarray | None], hand_near: np.ndarray) -> tuple[float, int]:
+    """Horizontal shift of the object over the trailing frames with no hand at it, and how many there are.
+
+    Reads the per-frame visible-surface centroid (world) of the object in the last run of frames,
+    after the hand let go, in which no skin is near it (``hand_near_frames``): an object nobody
+    touches rests. (0.0, n) when fewer than two such frames have a centroid.
+
+    Args:
+        centroids: per frame (3,) world centroid of the object's visible surface, or None.
+        hand_near: (T,) bool from ``hand_near_frames``.
+    """
+    tail: list[int] = []
+    for t in range(len(hand_near) - 1, 0, -1):
+        if hand_near[t]:
+            break
+        tail.append(t)
+    known = [t for t in sorted(tail) if centroids[t] is not None]
+    if len(known) < 2:
+        return 0.0, len(known)
+    a, b = centroids[known[0]], centroids[known[-1]]
+    return float(np.linalg.norm((b - a)[:2])), len(known)  # type: ignore[operator]
+
+
+def hand_object_offsets(frames: np.ndarray, depth: np.ndarray, masks: np.ndarray, idx: np.ndarray, K,
+                        T_world_cam: np.ndarray) -> np.ndarray:
+    """(len(idx), 3) offset of the hand from the object per frame, world, metres (NaN where not seen).
+
+    The hand is the median of its visible skin points, the object the centroid of its visible
+    surface (both masks eroded by SUBTLE_ERODE_PX). A hand holding an object keeps this offset
+    while carrying it; one that passes into the object moves by its half width and back.
+
+    Args:
+        depth: (T, H, W) calibrated depth, metres.
+    """
+    out = np.full((len(idx), 3), np.nan)
+    for i, t in enumerate(idx):
+        G = _points_grid(depth[t], K)
+        skin = _eroded(skin_mask(frames[t])) & np.isfinite(G[..., 2])
+        obj = _eroded(masks[t]) & np.isfinite(G[..., 2])
+        if skin.sum() < 20 or obj.sum() < 20:
+            continue
+        out[i] = _world(np.median(G[skin], axis=0), T_world_cam) - _world(G[obj].mean(axis=0), T_world_cam)
+    return out
+
+
+def grip_gaps(frames: np.ndarray, depth: np.ndarray, masks: np.ndarray, idx: np.ndarray, K) -> np.ndarray:
+    """(len(idx),) gap between the object's visible surface and the hand's, per frame, metres (NaN: not seen).
+
+    The gap is the distance (3D, from calibrated depth) from the object's points to their
+    GRIP_GAP_RANK-th nearest visible skin point: fingers closed on the object show skin next to
+    it; fingers closed short of it leave their gap even where the image shows them overlapping.
+    """
+    from scipy.spatial import cKDTree
+
+    out = np.full(len(idx), np.nan)
+    for i, t in enumerate(idx):
+        G = _points_grid(depth[t], K)
+        skin = _eroded(skin_mask(frames[t])) & np.isfinite(G[..., 2])
+        obj = _eroded(masks[t]) & np.isfinite(G[..., 2])
+        if skin.sum() < GRIP_GAP_RANK or obj.sum() < 10:
+            continue
+        dist, _ = cKDTree(G[obj]).query(G[skin])
+        out[i] = float(np.sort(dist)[GRIP_GAP_RANK - 1])
+    return out
+
+
+def _top_plane_normal(depth: np.ndarray, mask: np.ndarray, K, T_world_cam: np.ndarray) -> np.ndarray | None:
+    """Upward world normal of the plane through the object's top face in one frame, or None.
+
+    The top face is the eroded mask's pixels whose own normal (central differences of the depth,
+    FACE_NORMAL_STEP_PX apart) is within FACE_UP_DEG of vertical; the plane is the least-squares
+    fit through their points (its whole extent averages the per-pixel noise).
+    """
+    h = FACE_NORMAL_STEP_PX
+    G = _points_grid(depth, K)
+    ok = _eroded(mask) & np.isfinite(G[..., 2])
+    inner = np.zeros_like(ok)
+    inner[h:-h, h:-h] = ok[h:-h, h:-h] & ok[h:-h, 2 * h:] & ok[h:-h, :-2 * h] & ok[2 * h:, h:-h] & ok[:-2 * h, h:-h]
+    if inner.sum() < FACE_MIN_PX:
+        return None
+    du = np.zeros_like(G)
+    dv = np.zeros_like(G)
+    du[h:-h, h:-h] = G[h:-h, 2 * h:] - G[h:-h, :-2 * h]
+    dv[h:-h, h:-h] = G[2 * h:, h:-h] - G[:-2 * h, h:-h]
+    n = np.cross(du[inner], dv[inner]) @ T_world_cam[:3, :3].T
+    up = np.abs(n[:, 2]) > np.cos(np.radians(FACE_UP_DEG)) * np.linalg.norm(n, axis=1)
+    if up.sum() < FACE_MIN_PX:
+        return None
+    P = _world(G[inner][up], T_world_cam)
+    Q = P - P.mean(axis=0)
+    _, V = np.linalg.eigh(Q.T @ Q)
+    normal = V[:, 0]
+    return normal if normal[2] >= 0 else -normal
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
+def top_face_turn_deg(depth: np.ndarray, masks: np.ndarray, K,
+                      T_world_cam: np.ndarray) -> tuple[float | None, float | None]:
+    """(angle of the object's top face in the last frame to its first-frame top face, first-frame top face's
+    angle to the world vertical), degrees; None where the top face is not seen (``_top_plane_normal``).
+
+    Comparing the object with itself in one video's calibrated depth cancels most of what an
+    imperfect calibration tilts; the first-frame angle says whether the object started flat.
+    Measured at 320x240: clean carries turn their top <= 1.1 degrees and start within 1.1 of vertical.
+
+    Args:
+        depth: (T, H, W) calibrated depth, metres; masks: (T, H, W) bool object masks.
+    """
+    top0 = _top_plane_normal(depth[0], masks[0], K, T_world_cam)
+    top1 = _top_plane_normal(depth[-1], masks[-1], K, T_world_cam)
+    turn = None if top0 is None or top1 is None else _angle_deg(top0, top1)
+    start = None if top0 is None else _angle_deg(top0, np.array([0.0, 0.0, 1.0]))
+    return turn, start
+
+
+SHAPE_SMOOTH_PX = 5
+"""The shape check averages the depth difference over this many pixels square: the depth noise is
+independent per pixel, a bent surface is not."""
+
+
+def first_frame_shape_error(depth0: np.ndarray, sensor_depth: np.ndarray, mask0: np.ndarray) -> float | None:
+    """RMS error of shape, on the object, of the generated first-frame depth against the sensor's, metres.
+
+    Frame 0 of a rollout is the live view: after the affine calibration its depth must match the
+    sensor's. On the object (mask eroded) the difference is fitted by a plane in the image and the
+    plane removed (an imperfect calibration leaves an offset and a slope over a small object; a bend
+    is curved), the residual averaged over SHAPE_SMOOTH_PX square (noise), and its RMS returned.
+    Measured at 320x240: clean <= 0.5 mm, a 1.5-3 cm bend >= 2 mm. None when fewer than 20 pixels compare.
+
+    Args:
+        depth0: (H, W) calibrated generated depth of frame 0; sensor_depth: (H, W) live depth, metres.
+        mask0: (H, W) bool object mask of frame 0.
+    """
+    if depth0.shape != sensor_depth.shape or mask0.shape != depth0.shape:
+        raise ConfigError(f"depths {depth0.shape}, {sensor_depth.shape} and mask {mask0.shape} do not match")
+    D = depth0.astype(np.float64) - sensor_depth.astype(np.float64)
+    ok = _eroded(mask0) & np.isfinite(D) & (sensor_depth > 0)
+    if ok.sum() < 20:
+        return None
+    v, u = np.nonzero(ok)
+    A = np.stack([np.ones(len(u)), u, v], axis=1).astype(np.float64)
+    coef, *_ = np.linalg.lstsq(A, D[ok], rcond=None)
+    R = np.zeros_like(D)
+    R[ok] = D[ok] - A @ coef
+    k = (SHAPE_SMOOTH_PX, SHAPE_SMOOTH_PX)
+    num = cv2.boxFilter(R, -1, k, normalize=False)
+    den = cv2.boxFilter(ok.astype(np.float64), -1, k, normalize=False)
+    smooth = num[ok] / np.maximum(den[ok], 1.0)
+    return float(np.sqrt(np.mean(smooth**2)))
+
+
+def end_skin_area(frame: np.ndarray, mask: np.ndarray, px_per_m: float) -> float:
+    """Skin within END_SKIN_BAND_M of the object's mask in one frame (the last), square metres at its depth."""
+    _check_scale(px_per_m)
+    if not mask.any():
+        return 0.0
+    r = max(1, int(round(END_SKIN_BAND_M * px_per_m)))
+    band = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    return float((skin_mask(frame) & band).sum()) / px_per_m**2
+
+
+STACK_BAND_SHARE = 0.6
+"""Stack offset: the object's points up to this share of the block edge above its lowest, and the target's
+down to this share below its highest, are the two bands compared."""
+STACK_OUTLIER_M = 0.06
+"""Points farther than this from their block's median point are strays (flying pixels), metres."""
+
+
+def stack_offset_xy(depth: np.ndarray, obj_mask: np.ndarray, target_mask: np.ndarray, K, T_world_cam: np.ndarray,
+                    block_m: float) -> float | None:
+    """Horizontal offset of a block from the block it stands on, in one frame (the last), metres (None: unseen).
+
+    Compares the median (x, y) of the object's lowest band of visible points with that of the
+    target's highest band: the side faces either side of the joint, seen from the same view, so
+    the bias of a visible-surface centroid (which faces show depends on the height and the yaw)
+    is the same for both and cancels, as does what the depth calibration gets wrong there.
+    Measured at 320x240: within 1.5 mm of the true offset.
+
+    Args:
+        depth: (H, W) calibrated depth, metres; obj_mask, target_mask: (H, W) bool masks of the frame.
+        block_m: the block edge, metres.
+    """
+    G = _points_grid(depth, K)
+    bands = []
+    for mask, lowest in ((obj_mask, True), (target_mask, False)):
+        ok = _eroded(mask) & np.isfinite(G[..., 2])
+        if ok.sum() < 20:
+            return None
+        P = _world(G[ok], T_world_cam)
+        P = P[np.linalg.norm(P - np.median(P, axis=0), axis=1) < STACK_OUTLIER_M]
+        if lowest:
+            band = P[P[:, 2] < np.percentile(P[:, 2], 5) + STACK_BAND_SHARE * block_m]
+        else:
+            band = P[P[:, 2] > np.percentile(P[:, 2], 95) - STACK_BAND_SHARE * block_m]
+        if len(band) < 10:
+            return None
+        bands.append(np.median(band[:, :2], axis=0))
+    return float(np.linalg.norm(bands[0] - bands[1]))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from novaplan_core.config import SubtleChecksConfig
 from novaplan_core.language import asks_alignment, requested_turn_deg
 from novaplan_core.perception.props import perceive_receptacle, receptacle_kind
 from novaplan_core.perception.receptacle_map import ReceptacleMap
@@ -32,9 +33,18 @@ from novaplan_core.perception.rollout_checks import (
     _check_video,
     appearance_breaks,
     appeared_objects,
+    end_skin_area,
+    first_frame_shape_error,
+    grip_gaps,
     hand_contact_share,
     hand_cut_frames,
+    hand_near_frames,
+    hand_object_offsets,
     occluded_share,
+    rest_drift,
+    stack_offset_xy,
+    top_face_turn_deg,
+    visible_ratios,
     visible_share,
 )
 from novaplan_core.perception.scene_state import PerceivedObject
@@ -198,19 +208,119 @@ def _final_position(analysis: RolloutAnalysis, path_all: np.ndarray, flow_valid:
     return (T_world_cam @ np.append(z * ray, 1.0))[:3]
 
 
+LIFTED_M = 0.02
+"""An object whose path rises this far above its start is lifted: held by fingers that touch it, metres."""
+HAND_SLIP_EDGE_FRAMES = 2
+"""Carry frames at either end that the hand-slip check does not judge (lift-off and landing)."""
+HAND_SLIP_MAX_FRAMES = 6
+"""A hand away from its grip on the held object for more carry frames than this (or not in one run) is not
+passing through it: a turn of the object swings the offset for the rest of the carry."""
+GRIP_GAP_QUANTILE = 0.25
+"""The grip gap of a carry is this quantile of its frames' gaps: some frames of a real grip show the skin
+at the object even where the others see the fingers from a side."""
+HELD_MIN_VISIBLE = 0.6
+"""The hand-slip and grip-gap checks judge carry frames where the object shows at least this share of its
+unoccluded area (measured: clean carries about 0.9, a hand covering the object's camera side <= 0.4)."""
+GRIP_MIN_FRAMES = 3
+"""Fewer such frames than this and the grip gap is not judged."""
+FLAT_START_DEG = 10.0
+"""A block whose first-frame top face is within this of level started flat, degrees (the tilt check
+judges only those: one that started tipped may be set down flat)."""
+
+
+def _subtle_physics(rollout: Rollout, analysis: RolloutAnalysis, obs: Observation, carry: np.ndarray,
+                    filled: np.ndarray, px_per_m: float, checks: SubtleChecksConfig, details: dict) -> str | None:
+    """The physics of the subtle failures: a bent object surface, an object drifting on its own, and (a
+    carried block) a hand passing into it or closing short of it. Returns the failure, or None.
+
+    Reads the calibrated depth of frame 0 against the live sensor depth, the per-frame visible-surface
+    centroids with the frames where skin is near the object, and per carry frame the hand's skin points
+    and the object's (``perception.rollout_checks``). Writes what it measured into ``details``.
+    """
+    T_wc, K, n = obs.T_world_cam, obs.intrinsics, len(rollout.frames)
+    shape = first_frame_shape_error(analysis.depth_metric[0], obs.depth, analysis.masks[0])
+    near = hand_near_frames(rollout.frames, analysis.masks, px_per_m)
+    cents = [analysis.object_surface_centroid(t, T_wc, K, erode_px=1) for t in range(n)]
+    drift, rest_n = rest_drift(cents, near)
+    details.update(shape_error_m=None if shape is None else round(shape, 4), rest_drift_m=round(drift, 4),
+                   rest_frames=rest_n)
+    if shape is not None and shape > checks.shape_error_max_m:
+        return (f"physics: the object's surface is bent in the generated depth ({shape * 1000:.1f} mm from "
+                f"the live view's shape; at most {checks.shape_error_max_m * 1000:.1f})")
+    if drift > checks.rest_drift_max_m:
+        return (f"physics: the object slides {drift * 100:.1f} cm with no hand at it (over the last {rest_n} "
+                f"frames; at most {checks.rest_drift_max_m * 100:.1f})")
+    if "block" not in rollout.proposal.track_object.lower() or len(carry) == 0:
+        return None
+    # Where the hand hides much of the object, neither where the object is nor whether fingers touch it is
+    # seen well (and the visibility factor already ranks such a rollout down): the grip is judged on the
+    # rest. The carry's first and last frames are left out: lifting off and landing, the hand's visible
+    # part changes.
+    areas = analysis.masks.reshape(n, -1).sum(axis=1)
+    seen_well = carry[visible_ratios(areas, filled, carry, T_wc) >= HELD_MIN_VISIBLE]
+    judged = seen_well[HAND_SLIP_EDGE_FRAMES:len(seen_well) - HAND_SLIP_EDGE_FRAMES]
+    offs = hand_object_offsets(rollout.frames, analysis.depth_metric, analysis.masks, judged, K, T_wc)
+    seen = np.isfinite(offs).all(axis=1)
+    if seen.sum() >= GRIP_MIN_FRAMES:
+        dev = np.linalg.norm(offs[seen] - np.median(offs[seen], axis=0), axis=1)
+        off = dev > checks.hand_slip_m
+        slips = int(off.sum())
+        details.update(hand_slip_m=round(float(dev.max()), 4), hand_slip_frames=slips)
+        # Passing through is a few frames away from the grip and back, the carry going on either side; a
+        # turn of the held object (asked or not) swings the offset round for the rest of the carry instead.
+        run = np.flatnonzero(off)
+        transient = slips > 0 and run[-1] - run[0] + 1 == slips and slips <= HAND_SLIP_MAX_FRAMES \
+            and run[0] > 0 and run[-1] < len(dev) - 1
+        if checks.hand_slip_frames <= slips and transient:
+            return (f"physics: the hand passes into the object (its grip moves {dev.max() * 100:.1f} cm on the "
+                    f"object for {slips} carry frames)")
+    if float(np.max(filled[:, 2]) - filled[0, 2]) >= LIFTED_M and len(seen_well) >= GRIP_MIN_FRAMES:
+        gaps = grip_gaps(rollout.frames, analysis.depth_metric, analysis.masks, seen_well, K)
+        gaps = gaps[np.isfinite(gaps)]
+        if len(gaps):
+            gap = float(np.quantile(gaps, GRIP_GAP_QUANTILE))
+            details["grip_gap_m"] = round(gap, 4)
+            if gap > checks.grip_gap_max_m:
+                return (f"physics: the lifted object floats: the fingers stay {gap * 100:.1f} cm from it "
+                        f"(at most {checks.grip_gap_max_m * 100:.1f})")
+    return None
+
+
+def _subtle_result(rollout: Rollout, analysis: RolloutAnalysis, obs: Observation, err_xy: float | None,
+                   px_per_m: float, checks: SubtleChecksConfig, details: dict) -> str | None:
+    """The end pose of the subtle failures: hidden by the hand, a block a little off its block, tilted."""
+    end_skin = end_skin_area(rollout.frames[-1], analysis.masks[-1], px_per_m)
+    details["end_skin_m2"] = round(end_skin, 6)
+    if end_skin >= checks.end_skin_max_m2:
+        return f"result: the hand still covers the object in the last frame ({end_skin * 1e4:.0f} cm^2): its end pose is not seen"
+    if err_xy is not None and err_xy > checks.stack_tolerance_m:
+        return (f"result: ends {err_xy * 100:.1f} cm off the block it is set on (at most "
+                f"{checks.stack_tolerance_m * 100:.1f})")
+    if "block" in rollout.proposal.track_object.lower():
+        tilt, start = top_face_turn_deg(analysis.depth_metric, analysis.masks, obs.intrinsics, obs.T_world_cam)
+        details.update(top_tilt_deg=None if tilt is None else round(tilt, 1),
+                       start_tilt_deg=None if start is None else round(start, 1))
+        # a block that starts tipped may rightly be set down flat: only one that started flat is judged
+        if tilt is not None and start is not None and start <= FLAT_START_DEG and tilt > checks.tilt_max_deg:
+            return f"result: the block ends tilted {tilt:.0f} deg (resting on an edge; at most {checks.tilt_max_deg:.0f})"
+    return None
+
+
 def _visibility_factor(share: float) -> float:
     return float(np.clip((share - VISIBILITY_FLOOR) / (VISIBILITY_FULL - VISIBILITY_FLOOR), 0.0, 1.0))
 
 
 def score_rollout(
     rollout: Rollout, analysis: RolloutAnalysis | None, obs: Observation, scene: dict[str, PerceivedObject],
-    error: str | None = None, receptacles: ReceptacleMap | None = None,
+    error: str | None = None, receptacles: ReceptacleMap | None = None, checks: SubtleChecksConfig | None = None,
 ) -> Score:
     """Score one rollout; ``analysis`` is None when grounding failed with ``error``.
 
     ``receptacles``: the episode's remembered receptacle poses, for the intended place while a block
-    covers the receptacle (``intended_destination``); None reads the live view only.
+    covers the receptacle (``intended_destination``); None reads the live view only. ``checks``: the
+    thresholds of the subtle-failure checks (default ``SubtleChecksConfig()``).
     """
+    checks = checks or SubtleChecksConfig()
     rid = rollout.rollout_id
     if analysis is None:
         return Score(rid, 0.1, False, f"physics: could not be grounded ({error})", "physics")
@@ -315,6 +425,9 @@ def score_rollout(
     if judged and contact < MIN_CONTACT_SHARE:
         return Score(rid, 0.1, False, f"physics: the object moves with no hand touching it "
                      f"(contact in {contact * 100:.0f}% of {judged} transport frames)", "physics", details)
+    subtle = _subtle_physics(rollout, analysis, obs, carry, filled, px_per_m, checks, details)
+    if subtle is not None:
+        return Score(rid, 0.1, False, subtle, "physics", details)
     if dest is None:
         return Score(rid, 0.3, True, "result: moved, but no target to check against", None, details)
     want = dest - p0
@@ -336,6 +449,16 @@ def score_rollout(
     details["final_error_m"] = err
     if err > RESULT_TOLERANCE_M:
         return Score(rid, 0.2, False, f"result: ends {err * 100:.1f} cm from the intended place", "result", details)
+    target = rollout.proposal.target_object or ""
+    on_block = receptacle_kind(target) is None and "block" in target.lower()
+    err_xy = None
+    if on_block:  # the block and the one it stands on, in the last frame
+        err_xy = stack_offset_xy(analysis.depth_metric[-1], analysis.masks[-1],
+                                 colour_mask(rollout.frames[-1], colour_of(target)), K, T_wc, BLOCK_SIZE)
+        details["stack_offset_m"] = None if err_xy is None else round(err_xy, 4)
+    subtle = _subtle_result(rollout, analysis, obs, err_xy, px_per_m, checks, details)
+    if subtle is not None:
+        return Score(rid, 0.2, False, subtle, "result", details)
     asked = requested_turn_deg(rollout.proposal.action)
     breaks = appearance_breaks(rollout.frames, analysis.masks, carry, px_per_m)
     yaw = _flow_yaw_deg(flow.Ts_motion, T_wc) if flow.valid else 0.0
