@@ -169,3 +169,36 @@ def test_sigterm_is_handled_like_sigint() -> None:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(5.0)
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+# -- E-STOP over viser's WebSocket -------------------------------------------------------------------
+
+_CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 1.0], "fov": 1.0,
+           "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640, "look_at": [0.0, 0.0, 0.0],
+           "up_direction": [0.0, 0.0, 1.0]}
+"""What a viser page sends first; the server counts a client connected from then on."""
+
+
+def _press(ws: Any, uuid: str) -> None:
+    """Speak viser's wire protocol as its page does: the camera, then a click on the button ``uuid``."""
+    import msgspec
+
+    ws.send(msgspec.msgpack.encode(_CAMERA))
+    ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": True}}))
+
+
+def test_estop_stays_open_to_a_same_origin_viewer_and_closed_to_a_foreign_page(served: Any) -> None:
+    from app.console.decision_panel import DecisionPanel
+
+    server, _, _ = served
+    pressed = threading.Event()
+    panel = DecisionPanel(server, on_decision=lambda _d: None, on_estop=pressed.set,
+                          on_auto_approve=lambda _v: None, on_start=lambda: None, gate=lambda _e: False)
+    uuid = panel.estop._impl.uuid  # the button's id on the wire (a viewer's page reads it from the GUI messages)
+    port = server.get_port()
+    with pytest.raises(websockets.exceptions.InvalidStatus):
+        _ws(port, "http://evil.example")  # a foreign page never gets a socket to press it with
+    assert not pressed.is_set()
+    with _ws(port, f"http://127.0.0.1:{port}") as viewer:  # no token, decisions gated off: still a viewer
+        _press(viewer, uuid)
+        assert pressed.wait(10.0)
