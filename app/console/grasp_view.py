@@ -1,10 +1,13 @@
 """3D overlays of the grasp and motion decisions: grasp candidates coloured by score, the motion's ghost arm.
 
-Candidates are one batched gripper mesh (the box model the collision filter uses) per
-group: the kept ones coloured by their S_total from red (low) to green (high), the
-chosen one on top in blue, and optionally the filtered-out ones in grey. Clicking a
-kept candidate reports its index in the candidate set (viser sends the instance index
-of a clicked batched mesh).
+Candidates are drawn the way grasp tools draw them: a thin gripper wireframe per grasp (a
+stem along the approach, the palm bar across the opening, two fingers), every wireframe
+of a group in ONE batched line-segment primitive. The kept ones are coloured by their
+S_total from red (lowest of the set) through yellow to green (highest), only the best
+``top_k`` by default; the filtered-out ones in grey on request; the selected one thick
+and blue on top. A line primitive cannot be clicked in viser, so each kept wireframe
+carries a small knob at its palm (one batched mesh, same colours): clicking a knob
+reports that candidate's index (viser sends the instance index of a clicked batched mesh).
 
 The ghost arm is a cheap stand-in for a second FR3 mirror: the arm's joint anchors and
 the TCP at a few key joint configurations of the planned trajectory (where the gripper
@@ -22,15 +25,27 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from novaplan_core.grasping.gripper_model import BOX_HALVES, box_centres
+from novaplan_core.grasping.gripper_model import BOX_HALVES, PAD_HALF, box_centres
 from novaplan_core.sim.world import SimWorld
 
 MAX_DRAWN = 500
 """Most candidates drawn per group (kept: the best by score; filtered: an even sample)."""
+TOP_K_DEFAULT = 30
+"""Kept candidates drawn by default (the best by score); the grasp panel's slider shows more."""
+WIRE_THICKNESS_M = 0.0015
+"""Line thickness of a candidate's wireframe, metres (world units)."""
+SELECTED_THICKNESS_M = 0.004
+"""Line thickness of the selected candidate's wireframe, metres."""
+KNOB_RADIUS_M = 0.005
+"""Radius of the clickable knob at each kept wireframe's palm, metres."""
 GREY = (150, 150, 150)
 CHOSEN_BLUE = (40, 110, 255)
 GHOST_CYAN = (80, 220, 255)
 
+_BASE_PALM_Z = box_centres(0.06)[0, 4, 2] + BOX_HALVES[4, 2]
+"""z of the palm (the housing's finger-side face), gripper frame, metres."""
+_BASE_COUPLING_Z = _BASE_PALM_Z - 0.04
+"""z where a wireframe's stem starts (4 cm behind the palm), gripper frame, metres."""
 _BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 _BOX_FACES = np.array([
     [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
@@ -45,6 +60,42 @@ def gripper_mesh(opening_m: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
         verts.append(c + _BOX_CORNERS * half)
         faces.append(_BOX_FACES + 8 * k)
     return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def gripper_wireframe(opening_m: float = 0.06) -> np.ndarray:
+    """(4, 2, 3) float32 line segments of a parallel-jaw gripper, gripper frame, metres.
+
+    The TCP is the origin (between the pads), +z the approach, +x the opening: a stem from
+    the coupling to the palm, the palm bar across the opening, two fingers to the pad tips.
+    """
+    half = 0.5 * float(opening_m)
+    palm_z = float(_BASE_PALM_Z)
+    tip_z = float(PAD_HALF[2])
+    base_z = float(_BASE_COUPLING_Z)
+    return np.array([
+        [[0.0, 0.0, base_z], [0.0, 0.0, palm_z]],
+        [[-half, 0.0, palm_z], [half, 0.0, palm_z]],
+        [[-half, 0.0, palm_z], [-half, 0.0, tip_z]],
+        [[half, 0.0, palm_z], [half, 0.0, tip_z]],
+    ], dtype=np.float32)
+
+
+def wireframes_world(Ts_world_tcp: np.ndarray, wire_g: np.ndarray) -> np.ndarray:
+    """(G * S, 2, 3) float32 segments of ``wire_g`` (S, 2, 3), gripper frame, placed at each (G, 4, 4) pose."""
+    Ts = np.asarray(Ts_world_tcp, dtype=np.float64).reshape(-1, 4, 4)
+    pts = np.einsum("gij,skj->gski", Ts[:, :3, :3], wire_g.astype(np.float64)) + Ts[:, None, None, :3, 3]
+    return pts.reshape(-1, 2, 3).astype(np.float32)
+
+
+def score_legend_html(lo: float, hi: float) -> str:
+    """An HTML colour bar from red (``lo``) through yellow to green (``hi``) with both scores written."""
+    return ("<div style='font-size:0.8em'>S_total of the drawn grasps"
+            "<div style='height:10px;border-radius:3px;margin:2px 0;"
+            "background:linear-gradient(to right,rgb(230,0,34),rgb(230,230,34),rgb(0,230,34))'></div>"
+            f"<div style='display:flex;justify-content:space-between'><span>{lo:.3f}</span>"
+            f"<span>{hi:.3f}</span></div>"
+            "<span style='color:rgb(40,110,255)'>&#9632;</span> selected &nbsp; "
+            "<span style='color:rgb(150,150,150)'>&#9632;</span> filtered out (on request)</div>")
 
 
 def score_colors(scores: np.ndarray) -> np.ndarray:
@@ -71,15 +122,26 @@ class GraspView:
         self._server = server
         self._world = world
         self._verts, self._faces = gripper_mesh()
-        self._kept: viser.BatchedMeshHandle | None = None
-        self._filtered: viser.BatchedMeshHandle | None = None
-        self._chosen: viser.MeshHandle | None = None
+        self._wire = gripper_wireframe()
+        self._kept: viser.LineSegmentsHandle | None = None
+        self._knobs: viser.BatchedMeshHandle | None = None
+        self._filtered: viser.LineSegmentsHandle | None = None
+        self._chosen: viser.LineSegmentsHandle | None = None
         self._kept_index = np.zeros(0, np.int64)
-        """Candidate index of each kept instance drawn."""
+        """Candidate index of each kept instance drawn (best first)."""
+        self._ranked = np.zeros(0, np.int64)
+        """Candidate index of every kept candidate, best first (up to MAX_DRAWN)."""
         self._Ts = np.zeros((0, 4, 4))
         """(G, 4, 4) T_world_tcp of every candidate of the set shown."""
+        self._scores = np.zeros(0)
+        """(G,) S_total of every candidate of the set shown."""
+        self._gone = np.zeros(0, np.int64)
         self._ghost: list[Any] = []
         self.show_filtered = False
+        self.top_k = TOP_K_DEFAULT
+        """How many of the best kept candidates are drawn."""
+        self.selected: int | None = None
+        """Candidate index drawn as selected (blue, thick), None for none or the top-down fallback."""
         self.on_pick: Callable[[int, Any], None] | None = None
         """Called with (candidate index, viser click event) when a kept candidate is clicked."""
         self._ghost_data = mujoco.MjData(world.model)
@@ -90,36 +152,83 @@ class GraspView:
         """Draw the candidates of a ``GraspChoice``; returns how many were drawn per group."""
         self.clear_candidates()
         cands, sel = getattr(choice, "candidates", None), getattr(choice, "selection", None)
-        drawn = {"kept": 0, "filtered": 0}
         if cands is None or sel is None or len(cands) == 0:
-            return drawn
+            return {"kept": 0, "filtered": 0}
         scores = np.asarray(sel.scores, dtype=np.float64)
         removed = np.array([r is not None for r in sel.removed_by])
         kept = np.nonzero(~removed)[0]
-        kept = kept[np.argsort(-scores[kept])][:MAX_DRAWN]
+        self._ranked = kept[np.argsort(-scores[kept], kind="stable")][:MAX_DRAWN]
         gone = np.nonzero(removed)[0]
         if gone.size > MAX_DRAWN:
             gone = gone[np.linspace(0, gone.size - 1, MAX_DRAWN).astype(np.int64)]
-        Ts = np.asarray(cands.Ts_world_tcp)
-        self._Ts = Ts
+        self._gone = gone
+        self._Ts = np.asarray(cands.Ts_world_tcp, dtype=np.float64)
+        self._scores = scores
+        index = getattr(choice, "index", None)
         with self._server.atomic():
-            if kept.size:
-                wxyz, pos = _poses(Ts[kept])
-                self._kept = self._server.scene.add_batched_meshes_simple(
-                    "/grasps/kept", self._verts, self._faces, wxyz, pos,
-                    batched_colors=score_colors(scores[kept]), opacity=0.55,
-                    cast_shadow=False, receive_shadow=False, lod="off")
-                self._kept_index = kept
-                self._kept.on_click(self._clicked)
+            self._draw_kept()
             if gone.size:
-                wxyz, pos = _poses(Ts[gone])
-                self._filtered = self._server.scene.add_batched_meshes_simple(
-                    "/grasps/filtered", self._verts, self._faces, wxyz, pos, batched_colors=GREY,
-                    opacity=0.25, cast_shadow=False, receive_shadow=False, lod="off", visible=self.show_filtered)
-            index = getattr(choice, "index", None)
-            self.mark_chosen(np.asarray(Ts[index]) if index is not None else getattr(choice.grasp, "T_world_tcp", None))
-        drawn["kept"], drawn["filtered"] = int(kept.size), int(gone.size)
-        return drawn
+                self._filtered = self._server.scene.add_line_segments(
+                    "/grasps/filtered", wireframes_world(self._Ts[gone], self._wire), colors=GREY,
+                    thickness=WIRE_THICKNESS_M, visible=self.show_filtered)
+            self.select(int(index) if index is not None else None,
+                        fallback=getattr(getattr(choice, "grasp", None), "T_world_tcp", None))
+        return self.drawn()
+
+    def drawn(self) -> dict[str, int]:
+        """How many candidates are drawn per group ("kept", "filtered")."""
+        return {"kept": int(self._kept_index.size), "filtered": int(self._gone.size)}
+
+    def score_range(self) -> tuple[float, float] | None:
+        """(lowest, highest) S_total of the kept candidates drawn, None when none is drawn."""
+        if self._kept_index.size == 0:
+            return None
+        s = self._scores[self._kept_index]
+        return float(s.min()), float(s.max())
+
+    def score_of(self, index: int) -> float | None:
+        """S_total of candidate ``index`` of the set shown, None if out of range."""
+        return float(self._scores[index]) if 0 <= index < self._scores.size else None
+
+    def rank_of(self, index: int) -> int | None:
+        """1-based rank of candidate ``index`` among the kept ones by score, None if it was filtered out."""
+        hits = np.nonzero(self._ranked == index)[0]
+        return int(hits[0]) + 1 if hits.size else None
+
+    def set_top_k(self, k: int) -> None:
+        """Draw the best ``k`` kept candidates (at least 1, at most MAX_DRAWN)."""
+        self.top_k = int(min(max(k, 1), MAX_DRAWN))
+        if self._ranked.size:
+            with self._server.atomic():
+                self._draw_kept()
+
+    def _draw_kept(self) -> None:
+        for handle in (self._kept, self._knobs):
+            if handle is not None:
+                handle.remove()
+        self._kept = self._knobs = None
+        kept = self._ranked[: self.top_k]
+        self._kept_index = kept
+        if not kept.size:
+            return
+        colors = score_colors(self._scores[kept])
+        seg_colors = np.repeat(colors[:, None, None, :], len(self._wire), axis=1)
+        seg_colors = np.broadcast_to(seg_colors, (kept.size, len(self._wire), 2, 3)).reshape(-1, 2, 3)
+        Ts = self._Ts[kept]
+        self._kept = self._server.scene.add_line_segments(
+            "/grasps/kept", wireframes_world(Ts, self._wire), colors=np.ascontiguousarray(seg_colors),
+            thickness=WIRE_THICKNESS_M)
+        palm = Ts[:, :3, :3] @ np.array([0.0, 0.0, _BASE_PALM_Z]) + Ts[:, :3, 3]
+        self._knobs = self._server.scene.add_batched_meshes_simple(
+            "/grasps/knobs", *_sphere(KNOB_RADIUS_M), np.tile([1.0, 0, 0, 0], (kept.size, 1)).astype(np.float32),
+            palm.astype(np.float32), batched_colors=colors, cast_shadow=False, receive_shadow=False, lod="off")
+        self._knobs.on_click(self._clicked)
+
+    def select(self, index: int | None, *, fallback: np.ndarray | None = None) -> None:
+        """Draw candidate ``index`` as the selected one (or the pose ``fallback`` (4, 4) when index is None)."""
+        pose = self.candidate_pose(index) if index is not None else None
+        self.selected = index if pose is not None else None
+        self.mark_chosen(pose if pose is not None else fallback)
 
     def mark_chosen(self, T_world_tcp: np.ndarray | None) -> None:
         """Draw (or move) the highlighted gripper at ``T_world_tcp`` (4, 4), world frame."""
@@ -128,10 +237,9 @@ class GraspView:
             self._chosen = None
         if T_world_tcp is None:
             return
-        wxyz, pos = _poses(T_world_tcp)
-        self._chosen = self._server.scene.add_mesh_simple(
-            "/grasps/chosen", self._verts * 1.02, self._faces, color=CHOSEN_BLUE, opacity=0.9,
-            wxyz=wxyz[0], position=pos[0], cast_shadow=False)
+        self._chosen = self._server.scene.add_line_segments(
+            "/grasps/chosen", wireframes_world(np.asarray(T_world_tcp), self._wire), colors=CHOSEN_BLUE,
+            thickness=SELECTED_THICKNESS_M)
 
     def candidate_pose(self, index: int) -> np.ndarray | None:
         """(4, 4) T_world_tcp of candidate ``index`` of the set shown, None if out of range."""
@@ -145,14 +253,18 @@ class GraspView:
 
     def clear_candidates(self, keep_chosen: bool = False) -> None:
         """Remove the candidate overlays (all but the chosen gripper if ``keep_chosen``)."""
-        for handle in (self._kept, self._filtered) + (() if keep_chosen else (self._chosen,)):
+        for handle in (self._kept, self._knobs, self._filtered) + (() if keep_chosen else (self._chosen,)):
             if handle is not None:
                 handle.remove()
-        self._kept = self._filtered = None
+        self._kept = self._knobs = self._filtered = None
         if not keep_chosen:
             self._chosen = None
+            self.selected = None
         self._kept_index = np.zeros(0, np.int64)
+        self._ranked = np.zeros(0, np.int64)
+        self._gone = np.zeros(0, np.int64)
         self._Ts = np.zeros((0, 4, 4))
+        self._scores = np.zeros(0)
 
     def _clicked(self, event: Any) -> None:
         k = getattr(event, "instance_index", None)
