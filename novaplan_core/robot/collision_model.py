@@ -7,7 +7,7 @@
 - the **perceived points** of the current observation (depth at ``cloud_stride_px``, world frame),
   minus the table band, minus what lies within ``robot_filter_m`` of the robot's own geometry at the
   observed joint angles, minus what lies within ``grasped_exclusion_m`` of the grasped object's
-  points. Points of the support (what the object is set on: a block, a cup, a slot, a board) are
+  points or of their convex hull (what its mask missed, a strut or an edge, is still the object). Points of the support (what the object is set on: a block, a cup, a slot, a board) are
   kept apart: they may lie up to ``support_margin_m`` inside the robot's geometry (placing presses
   the jaws onto the support), and the held object may touch them (that contact is the goal).
 - the **held object**: its perceived points, carried with the grasp (``T_tcp_obj`` from the grasp
@@ -47,7 +47,7 @@ from typing import Protocol
 
 import mujoco
 import numpy as np
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from novaplan_core.config import SafetyConfig
 from novaplan_core.errors import ConfigError
@@ -259,6 +259,18 @@ def _voxel_subsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
+def _inside_hull(points: np.ndarray, query: np.ndarray, grow_m: float) -> np.ndarray:
+    """(Q,) whether each query point lies within ``grow_m`` of the convex hull of ``points`` (N, 3), m;
+    all False when the points span no volume."""
+    if len(points) < 4 or len(query) == 0:
+        return np.zeros(len(query), bool)
+    try:
+        eq = ConvexHull(points).equations
+    except QhullError:
+        return np.zeros(len(query), bool)
+    return np.max(query @ eq[:, :3].T + eq[:, 3], axis=1) < grow_m
+
+
 def _box_surface_points(box: Sequence[float]) -> np.ndarray:
     """(K, 3) points on the faces of an axis-aligned box (cx, cy, cz, hx, hy, hz), FIXTURE_SPACING_M apart."""
     c, h = np.asarray(box[:3], float), np.asarray(box[3:], float)
@@ -333,6 +345,7 @@ class PerceivedCollisionModel:
         if len(G) and len(P):
             d, _ = cKDTree(G).query(P, distance_upper_bound=cfg.grasped_exclusion_m)
             P = P[~np.isfinite(d)]
+            P = P[~_inside_hull(G, P, cfg.grasped_exclusion_m)]  # parts of it its mask missed (a strut, an edge)
         S = np.zeros((0, 3)) if support_points is None else np.asarray(support_points, float).reshape(-1, 3)
         S = S[np.all(np.isfinite(S), axis=1)]
         if len(S) and len(P):
