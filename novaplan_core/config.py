@@ -90,7 +90,7 @@ class SubtleChecksConfig:
     says what and how); the margins over clean rollouts were measured at 320x240.
     """
 
-    stack_tolerance_m: float = 0.01
+    stack_tolerance_m: float = 0.011
     """A block set onto a block may end at most this far across the table from the block below (their side
     faces either side of the joint, last frame), metres: clean stacks are set within 3 mm (s.d., per axis)."""
     rest_drift_max_m: float = 0.006

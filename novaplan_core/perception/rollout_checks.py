@@ -347,6 +347,9 @@ smeared across silhouettes (flying pixels) for about that far."""
 GRIP_GAP_RANK = 10
 """The grip gap of a frame is the distance from the object to its this-many-th nearest visible skin point
 (the nearest few can be flying pixels smeared between finger and object)."""
+HELD_MIN_DEPTH_SHARE = 0.9
+"""Frames where less than this share of the skin's (or the object's) pixels have a depth are not judged by
+the hand-offset and grip-gap measures: a depth hole under part of the hand moves its median by centimetres."""
 HAND_NEAR_M = 0.03
 """Skin within this distance of the object's silhouette (metres at its depth) means a hand is at it."""
 HAND_NEAR_MIN_PX = 3
@@ -377,6 +380,14 @@ def _points_grid(depth: np.ndarray, K) -> np.ndarray:
 
 def _world(P_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     return P_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def _with_depth(mask: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+    """The eroded ``mask``'s pixels that have a depth, or None when fewer than HELD_MIN_DEPTH_SHARE of them do."""
+    core = _eroded(mask)
+    ok = core & np.isfinite(G[..., 2])
+    n = int(core.sum())
+    return ok if n and ok.sum() >= HELD_MIN_DEPTH_SHARE * n else None
 
 
 def hand_near_frames(frames: np.ndarray, masks: np.ndarray, px_per_m: float) -> np.ndarray:
@@ -435,9 +446,8 @@ def hand_object_offsets(frames: np.ndarray, depth: np.ndarray, masks: np.ndarray
     out = np.full((len(idx), 3), np.nan)
     for i, t in enumerate(idx):
         G = _points_grid(depth[t], K)
-        skin = _eroded(skin_mask(frames[t])) & np.isfinite(G[..., 2])
-        obj = _eroded(masks[t]) & np.isfinite(G[..., 2])
-        if skin.sum() < 20 or obj.sum() < 20:
+        skin, obj = _with_depth(skin_mask(frames[t]), G), _with_depth(masks[t], G)
+        if skin is None or obj is None or skin.sum() < 20 or obj.sum() < 20:
             continue
         out[i] = _world(np.median(G[skin], axis=0), T_world_cam) - _world(G[obj].mean(axis=0), T_world_cam)
     return out
@@ -455,9 +465,8 @@ def grip_gaps(frames: np.ndarray, depth: np.ndarray, masks: np.ndarray, idx: np.
     out = np.full(len(idx), np.nan)
     for i, t in enumerate(idx):
         G = _points_grid(depth[t], K)
-        skin = _eroded(skin_mask(frames[t])) & np.isfinite(G[..., 2])
-        obj = _eroded(masks[t]) & np.isfinite(G[..., 2])
-        if skin.sum() < GRIP_GAP_RANK or obj.sum() < 10:
+        skin, obj = _with_depth(skin_mask(frames[t]), G), _with_depth(masks[t], G)
+        if skin is None or obj is None or skin.sum() < GRIP_GAP_RANK or obj.sum() < 10:
             continue
         dist, _ = cKDTree(G[obj]).query(G[skin])
         out[i] = float(np.sort(dist)[GRIP_GAP_RANK - 1])
