@@ -611,6 +611,8 @@ def export_rrd(run_dir: Path | str, out_path: Path | str,
         rec.disconnect()
         if not tmp.is_file() or tmp.stat().st_size == 0:
             raise RecordingError(f"rerun wrote nothing to {tmp}")
+        with open(tmp, "rb") as fh:  # on disk before it takes the final name (rerun's sink does not fsync)
+            os.fsync(fh.fileno())
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)

@@ -314,13 +314,13 @@ def test_run_without_recording_artifacts_exports_what_it_has(episode, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_trajectory_the_loop_did_not_write_is_refused_by_name(episode, tmp_path):
+def test_a_trajectory_the_loop_did_not_write_is_skipped_by_name(episode, tmp_path):
     run = tmp_path / episode.run.name
     shutil.copytree(episode.run, run)
     np.savez(run / "step_001" / "trajectory.npz", times=np.zeros(3))
-    with pytest.raises(RecordingError, match="has no Ts_world_tcp"):
-        export_rrd(run, tmp_path / "bad.rrd")
-    assert not (tmp_path / "bad.rrd").exists()  # written whole or not at all
+    summary = export_rrd(run, tmp_path / "bad.rrd")  # the rest of the run is still exported
+    assert any("trajectory.npz" in t and "no Ts_world_tcp" in t for t in summary["torn"]), summary["torn"]
+    assert summary["steps"] == STEPS and (tmp_path / "bad.rrd").stat().st_size == summary["bytes"]
 
 
 @pytest.mark.slow
@@ -354,9 +354,10 @@ def test_bad_inputs_name_the_problem(tmp_path):
     with pytest.raises(RecordingError, match=r"must end in \.rrd"):
         export_rrd(run, tmp_path / "o.txt")
     (run / "events.jsonl").write_text('{"kind": "proposal", "step": 1}\nnot json\n{"kind": "tick", "step": 1}\n')
-    with pytest.raises(RecordingError, match="events.jsonl line 2 is not JSON"):
-        export_rrd(run, tmp_path / "o.rrd")
-    assert not (tmp_path / "o.rrd").exists()
+    # a line torn by a kill (then appended after by a resume) is skipped and named, not fatal
+    summary = export_rrd(run, tmp_path / "o.rrd")
+    assert any("events.jsonl" in t and "[2]" in t for t in summary["torn"]), summary["torn"]
+    assert summary["step_ids"] == [1]
     with pytest.raises(RecordingError, match=r"exactly one of spawn=True, url=\.\.\., path=\.\.\.; got none"):
         LiveRerunStreamer()
     with pytest.raises(RecordingError, match=r"got \['spawn', 'path'\]"):
