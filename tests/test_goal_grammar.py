@@ -312,3 +312,14 @@ def test_console_goal_box_refuses_then_starts_the_edited_goal(tmp_path):
         assert box.text.disabled and "Understood: put the yellow block on the blue block" in box.note.content
     finally:
         app.stop()
+
+
+def test_a_one_part_assembly_is_proposed():
+    """No ordering to state: the proposal set still carries a dependency analysis (the schema needs one)."""
+    from novaplan_core.planning.assembly_plan import AssemblyPlan
+
+    task = make_task("fmb_assembly", 0)
+    plan = AssemblyPlan.from_goal("insert the violet U-shaped part into its socket on the red board")
+    assert plan is not None and plan.orderings.orderings == ()
+    pset = plan.propose(make_world(task, 0).observe(), 3, (), None)
+    assert {p.track_object for p in pset.proposals} == {"purple U-shaped part"}

@@ -271,7 +271,8 @@ class AssemblyPlan:
                       "reasoning": f"{len(done)} of {len(self.steps)} steps done; {s.description}"}
                      for k in range(variants) for s in visible]
         reply = {"phase": "approaching" if not done else "transporting",
-                 "dependency_analysis": "\n".join(o.line() for o in self.orderings.orderings),
+                 "dependency_analysis": "\n".join(o.line() for o in self.orderings.orderings)
+                                        or "no ordering is needed",
                  "valid_objects": [s.part for s in visible], "proposals": proposals}
         # done comes from the camera only: a step verified earlier but knocked loose later is pending again
         # the U for the bar; a seat names no target object (the generic rubric would read "red board" as a
