@@ -67,8 +67,8 @@ def test_quick_console_benchmark_reports_the_four_numbers() -> None:
     for run in (execution, details["execution"]["execution_fast_tick"]):
         assert run["redraws"] <= run["ticks"] + 1
         assert run["redraws"] <= math.ceil(run["wall_s"] * CONSOLE_REDRAW_HZ) + 2
-    # Paced execution keeps simulated time behind wall-clock time; unthrottled it runs ahead of it.
-    assert execution["wall_s"] >= 0.95 * execution["sim_s"]
+    # Paced execution never runs ahead of wall-clock time (the pacer starts at the first tick, 1/60 s in).
+    assert execution["wall_s"] >= execution["sim_s"] - 0.1
     assert details["execution"]["execution_unthrottled"]["completed"]
     # Every click was acknowledged and timed; every viewer received pushed updates.
     assert details["click"]["clicks"] == cfg.clicks
