@@ -59,7 +59,8 @@ log = logging.getLogger(__name__)
 
 API_VERSION = "1"
 WEB_ASSETS = Path(web_assets.__file__).resolve().parent
-WEB_FILES: dict[str, str] = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css"}
+WEB_FILES: dict[str, str] = {"index.html": "text/html", "app.js": "text/javascript", "style.css": "text/css",
+                             "favicon.ico": "image/x-icon"}
 """The episode browser's files and their media types (nothing else in ``web_assets/`` is served)."""
 WS_POLL_S = 1.0
 """How often an idle event-stream handler wakes up to check the client is still there, seconds."""

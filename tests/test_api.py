@@ -650,3 +650,10 @@ def test_real_console_decision_round_trip(tmp_path: Path) -> None:
         if collector is not None:
             collector.close()
         app.stop()
+
+
+def test_the_browser_gets_a_favicon(client: TestClient) -> None:
+    r = client.get("/favicon.ico")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/x-icon"
+    assert r.content[:4] == b"\x00\x00\x01\x00" and r.content[22:26] == b"\x89PNG"  # an ICO holding a 32x32 PNG
+    assert r.content[6] == 32 and r.content[7] == 32

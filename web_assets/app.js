@@ -48,7 +48,7 @@ function renderEpisode(ep) {
   body.append(head, el("div", { class: "id" }, ep.id));
   const steps = ep.steps_total !== null && ep.steps_completed !== null
     ? `${ep.steps_completed}/${ep.steps_total} task steps, ${ep.steps} executed`
-    : `${ep.steps} steps executed`;
+    : `${ep.steps} ${ep.steps === 1 ? "step" : "steps"} executed`;
   body.append(el("div", { class: "meta" }, `${formatStarted(ep.started)} · ${steps}`));
   if (ep.error) body.append(el("div", { class: "err" }, ep.error));
   const links = el("div", { class: "links" });
@@ -67,6 +67,18 @@ function renderEpisode(ep) {
   return item;
 }
 
+function plainText(markdown) {
+  // The console's status line is markdown (**bold**, _italic_, `code`, line breaks): show its words only.
+  if (!markdown) return "";
+  return String(markdown)
+    .replace(/\*\*(.+?)\*\*/g, "$1")
+    .replace(/(^|\W)_(.+?)_(?=\W|$)/g, "$1$2")
+    .replace(/`([^`]*)`/g, "$1")
+    .replace(/\s*\n\s*/g, " ")
+    .replace(/ {2,}/g, " ")
+    .trim();
+}
+
 async function getJson(url) {
   const response = await fetch(url, { headers: { Accept: "application/json" } });
   if (!response.ok) throw new Error(`${url}: HTTP ${response.status}`);
@@ -78,7 +90,7 @@ async function loadInfo() {
   consoleUrl = info.console_url;
   const link = document.getElementById("console-link");
   link.href = consoleUrl;
-  document.getElementById("live-status").textContent = info.status || (info.episode_running
+  document.getElementById("live-status").textContent = plainText(info.status) || (info.episode_running
     ? `episode ${info.current_episode} running` : "no episode running");
 }
 

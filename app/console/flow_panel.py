@@ -32,7 +32,7 @@ def rotation_plot(rotation_degrees: Sequence[float] | None, theta_max_deg: float
     w, h = size_px
     fig = Figure(figsize=(w / 100.0, h / 100.0), dpi=100)
     canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.13, 0.24, 0.84, 0.68))
+    ax = fig.add_axes((0.13, 0.24, 0.84, 0.62))
     rot = np.asarray(rotation_degrees if rotation_degrees is not None else [], dtype=float)
     if rot.size:
         ax.plot(np.arange(rot.size), rot, color="#1f77b4", lw=1.5, label="θ per frame pair")
@@ -48,7 +48,8 @@ def rotation_plot(rotation_degrees: Sequence[float] | None, theta_max_deg: float
     ax.set_xlabel("frame pair", fontsize=8)
     ax.set_ylabel("deg", fontsize=8)
     ax.tick_params(labelsize=7)
-    ax.legend(fontsize=7, loc="upper left", frameon=False)
+    # Above the axes, so it never covers the θ_max line drawn near their top.
+    ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False, borderaxespad=0.1)
     canvas.draw()
     rgba = np.asarray(canvas.buffer_rgba())
     return np.ascontiguousarray(rgba[:, :, :3])

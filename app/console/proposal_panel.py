@@ -34,7 +34,7 @@ def proposals_markdown(proposals: Sequence[dict], mode: str, notes: Sequence[str
         lines.append(f"{i}. {_one_line(p.get('action'))}  \n   _track:_ {p.get('track_object')}{target}")
     lines += [f"- _note:_ {_one_line(n)}" for n in list(notes)[:MAX_NOTES]]
     if len(notes) > MAX_NOTES:
-        lines.append(f"- _... {len(notes) - MAX_NOTES} more notes_")
+        lines.append(f"- _... {len(notes) - MAX_NOTES} more notes (tick *Show all notes* below)_")
     return "\n".join(lines)
 
 
@@ -93,7 +93,11 @@ class ProposalPanel(KindPanel):
                                                color="green")
             self.edit = self.button(gui.add_button("Submit proposal edit", disabled=True), self._edited)
             self.list = gui.add_markdown("_No proposal yet._")
+            self.show_notes = gui.add_checkbox("Show all notes", False, visible=False,
+                                               hint="Every note of the proposal, in full.")
+            self.all_notes = gui.add_markdown("", visible=False)
             self.tree = gui.add_markdown("", visible=False)
+        self.show_notes.on_update(lambda _: setattr(self.all_notes, "visible", bool(self.show_notes.value)))
         self._controls += [self.action, self.track, self.target, self.mode]
         if control is not None:
             for handle in (self.action, self.track, self.target, self.mode):
@@ -123,6 +127,7 @@ class ProposalPanel(KindPanel):
     def new_step(self, step: int) -> None:
         self.list.content = "_No proposal yet._"
         self.tree.visible = False
+        self.show_notes.visible = self.all_notes.visible = False
         self._baseline = {}
 
     def fill(self, request: DecisionRequest) -> None:
@@ -130,7 +135,11 @@ class ProposalPanel(KindPanel):
         self._baseline = {}  # the fills below call the watchers
         proposals = list(payload.get("proposals") or [])
         mode = str(payload.get("mode", "greedy"))
-        self.list.content = proposals_markdown(proposals, mode, payload.get("notes") or ())
+        notes = [str(n) for n in payload.get("notes") or ()]
+        self.list.content = proposals_markdown(proposals, mode, notes)
+        self.all_notes.content = "\n".join(f"{i}. {' '.join(n.split())}" for i, n in enumerate(notes, start=1))
+        self.show_notes.visible = len(notes) > MAX_NOTES
+        self.all_notes.visible = self.show_notes.visible and bool(self.show_notes.value)
         first = proposals[0] if proposals else {}
         self.action.value = str(first.get("action") or "")  # type: ignore[misc]  # viser's setter
         self.track.value = str(first.get("track_object") or "")  # type: ignore[misc]  # viser's setter
