@@ -31,7 +31,7 @@ from novaplan_core.grasping.synthetic import (
 
 CFG = GraspConfig()
 
-# The gripper boxes as written in sim/scene.py::_add_gripper, relative to the TCP, for an
+# The gripper boxes as written in robot_model/description.py::add_gripper, relative to the TCP, for an
 # opening o: (name, centre(o), half extents). Kept independent of gripper_model on purpose.
 _PAD, _FINGER = (0.004, 0.011, 0.022), (0.006, 0.012, 0.02)
 REFERENCE_BOXES = (

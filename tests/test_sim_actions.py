@@ -187,7 +187,7 @@ def test_props_settle_stably_for_1s(task):
 
 
 def test_props_are_graspable_and_plausibly_heavy():
-    pad = 0.008  # thickness of a gripper pad (scene._add_gripper)
+    pad = 0.008  # thickness of a gripper pad (robot_model.description.add_gripper)
     assert 2 * DrawerUnit.HANDLE_HALF[0] < GRIPPER_STROKE - 2 * pad
     assert DrawerUnit.HANDLE_STANDOFF > pad + 0.01  # a pad (or fingers) fits behind the bar
     assert 2 * WateringCan.HANDLE_RADIUS < GRIPPER_STROKE - 2 * pad

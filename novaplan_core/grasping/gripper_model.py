@@ -5,7 +5,7 @@ pad centres; +Z is the approach direction (from the palm toward the object); +X 
 closing direction; +Y = Z x X. The TCP is ``TCP_OFFSET_M`` = 0.13 m along +Z from the FR3
 flange (``attachment_site``). ``T_world_tcp`` maps gripper-frame points to world.
 
-The boxes are read off ``novaplan_core/sim/scene.py::_add_gripper`` (flange frame, TCP at
+The boxes are read off ``novaplan_core/robot_model/description.py::add_gripper`` (flange frame, TCP at
 flange z = 0.13) and re-expressed relative to the TCP, for a pad opening ``o`` (the
 distance between the pads' inner faces, metres):
 

@@ -20,8 +20,9 @@ import numpy as np
 from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import ConfigError
 from novaplan_core.priors.blocks import BLOCK_SIZE
-from novaplan_core.robot_model.gripper import GRIPPER_STROKE, GRIPPER_TCP_OFFSET
-from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS, JOINT_TORQUE_LIMITS, load_fr3_spec
+from novaplan_core.robot_model.description import PAD_SOLREF, add_gripper, arm_to_torque_motors, load_fr3_spec
+from novaplan_core.robot_model.gripper import GRIPPER_STROKE
+from novaplan_core.sim.fr3 import ARM_JOINTS, HOME_QPOS
 
 if TYPE_CHECKING:
     from novaplan_core.sim.props import Prop
@@ -47,7 +48,7 @@ BLOCK_COLORS: dict[str, tuple[float, float, float]] = {
 }
 """Block colours (linear RGB in [0, 1]), chosen far apart in hue and away from skin."""
 
-CONTACT_SOLREF = (0.004, 1.0)
+CONTACT_SOLREF = PAD_SOLREF
 """solref (time constant s, damping ratio) on pads and objects: stiff enough to hold a block."""
 TIMESTEP = 0.002
 """Physics timestep, seconds."""
@@ -86,64 +87,6 @@ class SceneInfo:
     finger_joints: tuple[str, str] = ("finger_left", "finger_right")
     prop_names: tuple[str, ...] = ()
     """Names of the props, in build order (e.g. "cup_yellow", "drawer_green")."""
-
-
-def _add_gripper(spec: mujoco.MjSpec) -> None:
-    """Parallel-jaw gripper at attachment_site: +Z approach, X closing (GraspGen convention)."""
-    link7 = spec.body("fr3_link7")
-    site = spec.site("attachment_site")
-    grip = link7.add_body(name="gripper", pos=list(site.pos), quat=list(site.quat))
-    dark = [0.15, 0.15, 0.15, 1.0]
-    grip.add_geom(
-        name="gripper_coupling", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.038, 0.02, 0],
-        pos=[0, 0, 0.02], rgba=dark, mass=0.15,
-    )
-    grip.add_geom(
-        name="gripper_housing", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.025, 0.025],
-        pos=[0, 0, 0.065], rgba=dark, mass=0.6,
-    )
-    grip.add_site(name="tcp", pos=[0, 0, GRIPPER_TCP_OFFSET], size=[0.004, 0, 0], rgba=[1, 0, 1, 0.5])
-    half_stroke = GRIPPER_STROKE / 2.0
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        finger = grip.add_body(name=f"finger_{side}_body", pos=[0, 0, 0.09])
-        finger.add_joint(
-            name=f"finger_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[sign, 0, 0],
-            range=[0.0, half_stroke], damping=5.0, armature=0.01,
-        )
-        # Pad inner face sits at x = sign * q, so q is the half opening.
-        finger.add_geom(
-            name=f"pad_{side}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.004, 0.011, 0.022],
-            pos=[sign * 0.004, 0, GRIPPER_TCP_OFFSET - 0.09], rgba=[0.3, 0.3, 0.3, 1],
-            friction=[1.5, 0.02, 0.002], solref=list(CONTACT_SOLREF), condim=4, mass=0.05,
-            priority=1,
-        )
-        finger.add_geom(
-            name=f"finger_{side}_link", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.006, 0.012, 0.02],
-            pos=[sign * 0.012, 0, 0.0], rgba=dark, mass=0.05,
-        )
-        spec.add_actuator(
-            name=f"finger_{side}", target=f"finger_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT,
-            gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[2000.0] + [0] * 9,
-            # kv = 300 N s/m caps the jaw speed near 0.2 m/s, like a real 2F-85 (fast jaws
-            # that snap open kick a released block sideways).
-            biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0, -2000.0, -300.0] + [0] * 7,
-            # No forcerange: with the implicit integrator a clamped force still applies kv
-            # implicitly and the jaw stalls mid-stroke. kp alone sets the grip: kp * 25.4 mm
-            # is about 50 N on a 2-inch block.
-            ctrlrange=[0.0, half_stroke], ctrllimited=True,
-        )
-
-
-def _arm_to_torque_motors(spec: mujoco.MjSpec) -> None:
-    """Replace the arm's position servos with torque motors for our impedance controller."""
-    for act in list(spec.actuators):
-        spec.delete(act)
-    for name, tau in zip(ARM_JOINTS, JOINT_TORQUE_LIMITS):
-        spec.add_actuator(
-            name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
-            gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[1.0] + [0] * 9,
-            biastype=mujoco.mjtBias.mjBIAS_NONE, ctrlrange=[-tau, tau], ctrllimited=True,
-        )
 
 
 def _add_environment(spec: mujoco.MjSpec, block_colors: dict[str, tuple[float, float, float]]) -> tuple[str, ...]:
@@ -201,8 +144,8 @@ def build_scene_spec(
 ) -> tuple[mujoco.MjSpec, SceneInfo]:
     """Build the full tabletop spec (not compiled): robot, table, camera, blocks, then ``props``."""
     spec, source = load_fr3_spec()
-    _arm_to_torque_motors(spec)
-    _add_gripper(spec)
+    arm_to_torque_motors(spec)
+    add_gripper(spec)
     names = _add_environment(spec, dict(BLOCK_COLORS if block_colors is None else block_colors))
     seen = set(names)
     for prop in props:
