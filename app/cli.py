@@ -22,6 +22,7 @@ import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from app.guard import MAX_WS_CLIENTS
 from app.resume import add_parser as add_resume_parser
 from app.resume import write_run_options
+from app.sim_serve.cli import add_sim_parser
 from novaplan_core.backends.registry import (
     REAL_MODELS_HELP,
     ROLE_CHOICES,
@@ -126,6 +127,8 @@ def _task_for(args: argparse.Namespace, task: Any) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.backends == "services":
+        return _run_services(args)
     from app.progress import RolloutProgressBar
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.tasks import make_task, world_for
@@ -184,6 +187,33 @@ def cmd_run(args: argparse.Namespace) -> int:
     # An episode that ended in an error (a backend failure, an abort, a refused trajectory) is a fault of
     # the run, not a task outcome: the exit status says so (a plain task failure still exits 0).
     return EXIT_EPISODE_ERROR if errors else 0
+
+
+def _run_services(args: argparse.Namespace) -> int:
+    """``novaplan run --backends services``: the roles through their adapters, no simulator in this process."""
+    from app.services_run import run_services
+
+    if args.episodes < 1:
+        raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
+    interrupted = threading.Event()
+    runners: list[Any] = []
+
+    def stop() -> None:
+        interrupted.set()
+        for runner in runners:
+            runner.stop_event.set()
+
+    with _on_stop_signals(stop):
+        summary = run_services(args, _config(args), _progress, interrupted, on_runner=runners.append)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for e in summary["episodes"]:
+            note = f" (error: {e['error']})" if e["error"] else ""
+            print(f"{e['episode_id']}: {'success' if e['success'] else 'failure'} "
+                  f"{e['steps_completed']}/{e['steps_total']} in {e['wall_s']} s -> {e['dir']}{note}")
+        print(f"success rate {summary['success_rate']:.2f}")
+    return EXIT_EPISODE_ERROR if summary["errors"] else 0
 
 
 def cmd_console(args: argparse.Namespace) -> int:
@@ -358,6 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--handoff-dir", default=None,
                         help="--robot handoff: observation inbox root (NovaPlan's --observation_dir; "
                              "default <run>/external_observations)")
+        sp.add_argument("--backends", choices=("sim", "services"), default="sim",
+                        help="sim: every role in-process on the embedded simulated world (default); services: "
+                             "every role through its real adapter (video, depth and hand services, GraspGen, the "
+                             "file handoff to a controller; start them with `novaplan sim serve`), the planning "
+                             "process importing no simulator; a per-role flag other than sim overrides one role")
         sp.add_argument("--handoff-wait", type=float, default=600.0,
                         help="--robot handoff: seconds to wait for the robot's READY per step (default 600)")
 
@@ -429,6 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     rrd.add_argument("--json", action="store_true", help="print the export summary as one JSON line")
     rrd.set_defaults(func=cmd_export_rrd)
     add_resume_parser(sub)
+    add_sim_parser(sub)
     return p
 
 
@@ -436,6 +472,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    if not args.verbose:  # one line per HTTP request drowns the progress lines; -v shows them
+        logging.getLogger("httpx").setLevel(logging.WARNING)
     try:
         return args.func(args)
     except NovaPlanError as exc:

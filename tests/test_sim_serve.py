@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.sim_serve.serve import ServePorts, SimServe, check_ports_free
+from app.sim_serve.ports import ServePorts
+from app.sim_serve.serve import SimServe, check_ports_free
 from novaplan_core.backends.file_handoff import FileHandoffRobot
 from novaplan_core.backends.graspgen_zmq import GraspGenZMQClient
 from novaplan_core.backends.novaplan_flow import NovaPlanObjectFlowClient

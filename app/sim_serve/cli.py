@@ -8,10 +8,11 @@ import sys
 import threading
 from pathlib import Path
 
-from app.sim_serve.serve import ServePorts, SimServe, serve_forever
+from app.sim_serve.ports import ServePorts
 
 
 def cmd_sim_serve(args: argparse.Namespace) -> int:
+    from app.sim_serve.serve import SimServe, serve_forever
     from novaplan_core.sim.tasks import make_task
 
     make_task(args.task, args.seed)  # an unknown task is refused (exit 2) before anything binds

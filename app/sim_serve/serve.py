@@ -25,6 +25,7 @@ from typing import Any
 
 import uvicorn
 
+from app.sim_serve.ports import ServePorts
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 from novaplan_core.sim.serve.controller import SimHandoffController
@@ -35,16 +36,6 @@ from novaplan_core.sim.tasks import make_task, make_world
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
-
-
-@dataclass(frozen=True)
-class ServePorts:
-    """Where each service listens (127.0.0.1)."""
-
-    video: int = 7000
-    flow: int = 7001
-    hand: int = 8080
-    graspgen: int = 5556
 
 
 def check_ports_free(ports: dict[str, int]) -> None:

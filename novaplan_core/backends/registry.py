@@ -111,10 +111,11 @@ def make_imaginer(video: str, depth: str, world: Any, *, depth_weights: str | No
     if depth_weights and depth != "transformers":
         raise ConfigError("--depth-weights goes with --depth transformers")
     from novaplan_core.planning.imagination import ServiceImaginer
-    from novaplan_core.sim.imaginer import SimImaginer
-    from novaplan_core.sim.video_model import SimVideoModel
 
     if video == "sim":
+        from novaplan_core.sim.imaginer import SimImaginer
+        from novaplan_core.sim.video_model import SimVideoModel
+
         if depth == "transformers":
             from novaplan_core.models.depth import LearnedDepthImaginer
 

@@ -63,6 +63,7 @@ from novaplan_core.planning.roles import Cell, Task
 from novaplan_core.planning.strategic import plan_strategic
 from novaplan_core.planning.verification import Verdict
 from novaplan_core.recording_artifacts import write_observation
+from novaplan_core.robot.controller import ExecutionResult
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import JointTrajectory
 from novaplan_core.supervisor import Decision, DecisionRequest, Supervisor
@@ -259,13 +260,23 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             self._emit("injected", step, after)
         return result
 
-    def _hand_off(self, step: int, grounded: GroundedMotion) -> Observation:
-        """Give the validated step to the external robot and wait for its observation."""
+    def _handed_over_result(self, traj: JointTrajectory, after: Observation) -> ExecutionResult:
+        """What the external controller's observation says of the handed-over motion: where the arm ended
+        against where the checked trajectory ends (the controller reports joint angles, not a log)."""
+        q_end = np.asarray(after.q, dtype=float)
+        tcp_err = float(np.linalg.norm(self.kin.fk(q_end)[:3, 3] - self.kin.fk(traj.q[-1])[:3, 3]))
+        return ExecutionResult(completed=True, stopped=False, duration_s=float(traj.duration),
+                               max_tracking_error_rad=float(np.abs(q_end - traj.q[-1]).max()),
+                               final_tcp_error_m=tcp_err, q_log=q_end[None, :], t_log=np.array([traj.duration]))
+
+    def _hand_off(self, step: int, grounded: GroundedMotion, traj: JointTrajectory) -> Observation:
+        """Give the validated step (its transforms and checked joint trajectory) to the external robot and
+        wait for its observation."""
         robot = self.robot
         if robot is None:
             raise ConfigError(f"step {step}: no external robot to hand the motion to (robot_factory was None)")
         self.progress(f"step {step}: handed to the external robot ({robot.name}); waiting for its observation")
-        ext = robot.execute(step, grounded.relative_ee_transforms, grounded.frame_indices)
+        ext = robot.execute(step, grounded.relative_ee_transforms, grounded.frame_indices, trajectory=traj)
         req = getattr(robot, "last_request", None)
         self._emit("handoff", step, {"robot": robot.name,
                                      "request": str(req.request_path) if req is not None else None,
@@ -426,7 +437,12 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                     raise UnsafeTrajectory("; ".join(report.violations))
                 self.progress(f"step {step}: executing {traj.duration:.1f} s of motion")
                 t = time.time()
-                result = self._execute(step, proposal, traj)
+                handed: Observation | None = None
+                if self.robot is not None and not self.world.mirrors_external_robot:
+                    handed = self._hand_off(step, grounded, traj)  # the external controller runs the checked samples
+                    result = self._handed_over_result(traj, handed)
+                else:
+                    result = self._execute(step, proposal, traj)
                 timing["execute_s"] = time.time() - t
                 atomic_save_npz(self.log.step_dir(step) / "executed.npz", t=result.t_log, q=result.q_log,
                          completed=result.completed, stopped=result.stopped)
@@ -435,9 +451,12 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                                               "final_tcp_error_m": result.final_tcp_error_m})
                 self._check_stop()
                 t = time.time()
-                after = self.world.observe()
-                if self.robot is not None:
-                    after = self._hand_off(step, grounded)
+                if handed is not None:
+                    after = handed
+                else:
+                    after = self.world.observe()
+                    if self.robot is not None:
+                        after = self._hand_off(step, grounded, traj)
                 self.log.write_image(step, "after.png", after.rgb)
                 target = StepTarget(frame=chosen.frames[-1], analysis=analysis)
                 verdict: Verdict = self.planner.verify(obs, after, target, proposal)

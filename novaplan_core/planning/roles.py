@@ -118,6 +118,9 @@ class Cell(Protocol):
     """The cell's live physics state, which episode resume snapshots (a simulator's ``MjData``)."""
     lock: Any
     """Guards ``data`` (a context manager)."""
+    mirrors_external_robot: bool
+    """With an external robot (the file handoff): True, the cell also executes each step itself (a simulated
+    twin); False, only the external robot moves and its observations are the cell's."""
 
     def observe(self) -> Observation:
         """The current RGB-D frame and arm state."""

@@ -67,6 +67,9 @@ class SimWorld:
     and gets its simulated roles (controller, hand estimator, ground truth, injection) from it.
     """
 
+    mirrors_external_robot = True
+    """With an external robot (``--robot handoff``) the simulated FR3 executes each step as its twin."""
+
     def __init__(self, seed: int = 0, scene: SceneModel | None = None, layout: dict[str, np.ndarray] | None = None,
                  drawer_openings: dict[str, float] | None = None):
         """Args:
