@@ -24,8 +24,9 @@ RUN_OPTIONS_FILE = "run_options.json"
 RUN_OPTIONS = ("task", "seed", "rollouts", "grasp", "video", "depth", "vlm", "hand", "robot", "inject",
                "handoff_dir", "handoff_wait")
 """The ``novaplan run`` arguments an episode is rebuilt from (``--episodes``, ``--json`` are not)."""
-OPTIONAL_RUN_OPTIONS = ("goal",)
-"""Arguments recorded when ``novaplan run`` has them (None when absent)."""
+OPTIONAL_RUN_OPTIONS = ("goal", "segmenter", "segmenter_weights", "depth_weights", "model_device", "model_dtype",
+                        "model_threads")
+"""Arguments recorded when ``novaplan run`` has them (None when absent: the run's defaults)."""
 EXIT_EPISODE_ERROR = 3
 """Exit status when the resumed episode ended in an error (as ``novaplan run``)."""
 
