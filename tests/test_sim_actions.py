@@ -547,7 +547,8 @@ def test_drawer_failure_modes(drawers):
     c = drawers.centroids(r, lambda f: colour_mask(f, "green"))
     assert c[t][1] - c[t - 1][1] > 0.05  # the handle jumps > 5 cm between two frames
     r = drawers.run(action, track, flaw="incomplete")
-    assert r.sidecar["drawer_opening_m"]["drawer_green"][-1] < 0.5 * GREEN_DRAWER.travel
+    c = drawers.centroids(r, lambda f: colour_mask(f, "green"))  # from the pixels: the handle stops short
+    assert c[-1][1] - c[0][1] < 0.5 * GREEN_DRAWER.travel
     r = drawers.run(action, track, flaw="vanish")  # a drawer cannot vanish: a clean rollout, labelled so
     assert r.sidecar["flaw"] is None and r.sidecar["flaw_not_applicable"] == "vanish"
 
