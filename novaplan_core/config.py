@@ -341,6 +341,8 @@ class SafetyConfig:
     support_margin_m: float = 0.008
     """The support's points (what the object is placed on) may lie this deep inside the robot's geometry,
     metres; the held object's contact with the support is the goal and is not a collision."""
+    support_contact_m: float = 0.005
+    """Perceived points this close to the carried object where it is released are its support, metres."""
     max_subdivisions: int = 6
     """Halvings of a sample interval whose clearance the endpoints do not certify (then refused)."""
 

@@ -134,6 +134,18 @@ def test_the_held_object_is_its_points_carried_with_the_grasp(kin, robot):
                                                      support_points=other, **kw)
     rep = check_motion(kin, tr, MOTION, SAFETY, world)
     assert rep.ok, rep.violations
+    # no support named (a seat): what the block touches where the jaws open is its support
+    T_release = _down(kin, onto)
+    world = PerceivedCollisionModel.from_observation(robot, SAFETY, pts, q_grasp, GRIPPER_MAX,
+                                                     T_world_tcp_release=T_release, **kw)
+    assert len(world.support_points) > 0 and len(world.points) < len(other)
+    tr_place = plan_joint_trajectory(kin, np.array([*wps[:4], T_release]),
+                                     np.array([GRIPPER_MAX, 0.0, 0.0, 0.0, 0.0]), q_grasp, MOTION)
+    assert check_motion(kin, tr_place, MOTION, SAFETY, world).ok
+    # released 10 cm to the side, the block's top is not its support: set 1 mm above it, refused
+    world = PerceivedCollisionModel.from_observation(robot, SAFETY, pts, q_grasp, GRIPPER_MAX,
+                                                     T_world_tcp_release=_down(kin, onto + [0, 0.1, 0]), **kw)
+    assert not check_motion(kin, tr_place, MOTION, SAFETY, world).ok
 
 
 def test_the_robot_own_points_are_not_obstacles(kin, robot):

@@ -278,10 +278,12 @@ class GroundingStage(LoopBase):
         pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, stride=self.cfg.safety.cloud_stride_px)
         support_pts = seat.points if seat is not None else (support.points if support is not None else None)
         carried = proposal.mode != "non_prehensile" and "drawer" not in proposal.track_object.lower().split()
+        release = grounded.Ts_world_tcp[grounded.labels.index("release")] if "release" in grounded.labels else None
         return PerceivedCollisionModel.from_observation(
             self._robot_geometry, self.cfg.safety, transform_points(obs.T_world_cam, pts_cam), obs.q, obs.gripper,
             grasped_points=target.points, support_points=support_pts,
             T_world_tcp_grasp=grounded.grasp.T_world_tcp if carried else None,
+            T_world_tcp_release=release if carried else None,
         )
 
     def _write_selected(self, step: int, rollout: Rollout, analysis: RolloutAnalysis) -> None:

@@ -9,7 +9,9 @@
   observed joint angles, minus what lies within ``grasped_exclusion_m`` of the grasped object's
   points or of their convex hull (what its mask missed, a strut or an edge, is still the object). Points of the support (what the object is set on: a block, a cup, a slot, a board) are
   kept apart: they may lie up to ``support_margin_m`` inside the robot's geometry (placing presses
-  the jaws onto the support), and the held object may touch them (that contact is the goal).
+  the jaws onto the support), and the held object may touch them (that contact is the goal). The
+  support is the named target's points and whatever lies within ``support_contact_m`` of the
+  carried object where the jaws open (a socket's walls when the target is only a seat).
 - the **held object**: its perceived points, carried with the grasp (``T_tcp_obj`` from the grasp
   pose), present while the jaws are closed. Each must keep ``held_clearance_m`` from every other
   perceived point and stay above the table top (less the depth it rested at, plus
@@ -312,6 +314,7 @@ class PerceivedCollisionModel:
         cls, robot: RobotGeometry, cfg: SafetyConfig, points_world: np.ndarray, q_observed: np.ndarray,
         gripper_observed: float, *, grasped_points: np.ndarray | None = None,
         support_points: np.ndarray | None = None, T_world_tcp_grasp: np.ndarray | None = None,
+        T_world_tcp_release: np.ndarray | None = None,
     ) -> PerceivedCollisionModel:
         """Build the world from one observation's points.
 
@@ -326,6 +329,9 @@ class PerceivedCollisionModel:
                 from the world and, with ``T_world_tcp_grasp``, carried while the jaws are closed.
             support_points: (S, 3) perceived points of what the object is set on, world frame.
             T_world_tcp_grasp: (4, 4) the grasp pose; None = nothing is carried (a push, a drawer pull).
+            T_world_tcp_release: (4, 4) where the jaws open again: the perceived points within
+                ``support_contact_m`` of the carried object there are the support too (a socket's walls,
+                a board no name points to).
         """
         P = np.asarray(points_world, float).reshape(-1, 3)
         P = P[np.all(np.isfinite(P), axis=1)]
@@ -348,6 +354,12 @@ class PerceivedCollisionModel:
             P = P[~_inside_hull(G, P, cfg.grasped_exclusion_m)]  # parts of it its mask missed (a strut, an edge)
         S = np.zeros((0, 3)) if support_points is None else np.asarray(support_points, float).reshape(-1, 3)
         S = S[np.all(np.isfinite(S), axis=1)]
+        if T_world_tcp_release is not None and T_world_tcp_grasp is not None and len(G) and len(P):
+            T_rel = np.asarray(T_world_tcp_release, float) @ np.linalg.inv(np.asarray(T_world_tcp_grasp, float))
+            at_release = G @ T_rel[:3, :3].T + T_rel[:3, 3]
+            d, _ = cKDTree(at_release).query(P, distance_upper_bound=cfg.support_contact_m)
+            S = np.concatenate([S, P[np.isfinite(d)]])
+            P = P[~np.isfinite(d)]
         if len(S) and len(P):
             d, _ = cKDTree(S).query(P, distance_upper_bound=0.004)
             S = np.concatenate([S, P[np.isfinite(d)]])
