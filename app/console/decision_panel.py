@@ -151,6 +151,7 @@ class RolloutChoicePanel(KindPanel):
         super().__init__("choose_rollout", submit, gate)
         self._top: int | None = None
         self._preselected: str | None = None
+        self._filled_step: int | None = None
         gui = server.gui
         with self.panel_folder(gui, "Rollout choice"):
             self.approve = self.approve_button(gui, "Approve top rollout",
@@ -193,12 +194,16 @@ class RolloutChoicePanel(KindPanel):
         payload = request.payload
         ids = [int(i) for i in payload.get("rollout_ids", [])]
         options = tuple(str(i) for i in ids) or (_NO_CANDIDATES,)
+        # Asked again in the same step (after a rescore or more rollouts): the operator's selection stays.
+        kept = str(self.rollout.value) if request.step == self._filled_step else None
+        self._filled_step = request.step
+        self._preselected = None  # the fills below call the watcher
         self.rollout.options = options
         default_id = request.default.rollout_id
         preselect = default_id if default_id in ids else self._top
-        self._preselected = None  # the fill below calls the watcher
-        self.rollout.value = str(preselect) if preselect in ids else options[0]  # type: ignore[misc]
-        self._preselected = str(self.rollout.value)
+        planner = str(preselect) if preselect in ids else options[0]
+        self.rollout.value = kept if kept in options else planner  # type: ignore[misc]
+        self._preselected = planner
         if payload.get("max_more"):
             self.count.max = int(payload["max_more"])
 

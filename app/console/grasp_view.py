@@ -195,6 +195,13 @@ class GraspView:
         hits = np.nonzero(self._ranked == index)[0]
         return int(hits[0]) + 1 if hits.size else None
 
+    def next_kept(self, index: int) -> int | None:
+        """The kept candidate ranked right after ``index`` (the best after the last), None when none is kept."""
+        if self._ranked.size == 0:
+            return None
+        rank = self.rank_of(index)
+        return int(self._ranked[rank % self._ranked.size]) if rank is not None else int(self._ranked[0])
+
     def set_top_k(self, k: int) -> None:
         """Draw the best ``k`` kept candidates (at least 1, at most MAX_DRAWN)."""
         self.top_k = int(min(max(k, 1), MAX_DRAWN))

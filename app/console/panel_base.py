@@ -73,6 +73,8 @@ class KindPanel:
         self._request: DecisionRequest | None = None
         self._controls: list[Any] = []
         """Handles disabled whenever this kind is not pending."""
+        self._answers: list[tuple[Any, Callable[[], Decision | None]]] = []
+        """Each answering button and what it sends (``press``: the keyboard shortcuts)."""
         self._folder: Any = None
         self._body: Any = None
         self.state: Any = None
@@ -102,6 +104,11 @@ class KindPanel:
     def phase(self) -> str:
         """``empty``, ``content``, ``pending`` or ``answered`` for the current step."""
         return self._phase
+
+    @property
+    def controls(self) -> list[Any]:
+        """The handles that answer or edit this kind (disabled while it is not pending)."""
+        return list(self._controls)
 
     @property
     def folder(self) -> Any:
@@ -258,8 +265,22 @@ class KindPanel:
     def button(self, handle: Any, make: Callable[[], Decision | None]) -> Any:
         """Register ``handle`` (a viser button) as a control that answers with ``make()``."""
         self._controls.append(handle)
+        self._answers.append((handle, make))
         handle.on_click(lambda event: self.answer(event, make))
         return handle
+
+    def press(self, event: Any, label: str | None = None) -> bool:
+        """Press the enabled button ``label`` (None: the approve button) for ``event``'s client, as a click would.
+
+        Returns:
+            False when the panel has no such button enabled (nothing is sent).
+        """
+        for handle, make in self._answers:
+            is_it = handle is self._approve if label is None else str(handle.label) == label
+            if is_it and not handle.disabled and self._request is not None:
+                self.answer(event, make)
+                return True
+        return False
 
     # -- layout ----------------------------------------------------------------------------------
 
