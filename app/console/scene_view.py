@@ -64,6 +64,34 @@ def depth_to_world_points(obs: Observation, max_points: int = MAX_CLOUD_POINTS) 
     return p_world.astype(np.float32), np.asarray(obs.rgb)[v, u].astype(np.uint8)
 
 
+def flatten_textures_of_primitives(model: mujoco.MjModel) -> list[int]:
+    """Give the materials of textured primitive geoms (boxes, spheres, ...) their texture's mean colour.
+
+    mjviser draws a primitive geom in its material's flat ``mat_rgba``: a block whose colour
+    lives in its texture (``mat_rgba`` white) would show white, the four blocks alike. This
+    sets ``mat_rgba[:3]`` to the texture's mean RGB times the material's own, in place (call
+    it on the console's private copy of the model, never on the one the camera renders).
+
+    Returns:
+        The material IDs changed.
+    """
+    changed = []
+    primitive = model.geom_type != mujoco.mjtGeom.mjGEOM_MESH
+    for mat in sorted({int(m) for m in model.geom_matid[primitive] if m >= 0}):
+        texids = [int(t) for t in np.atleast_1d(model.mat_texid[mat]) if t >= 0]
+        if not texids:
+            continue
+        t = texids[0]
+        n = int(model.tex_height[t] * model.tex_width[t] * model.tex_nchannel[t])
+        if n == 0 or model.tex_nchannel[t] < 3:
+            continue
+        pixels = np.asarray(model.tex_data[model.tex_adr[t]:model.tex_adr[t] + n], dtype=np.float64)
+        mean_rgb = pixels.reshape(-1, int(model.tex_nchannel[t]))[:, :3].mean(axis=0) / 255.0
+        model.mat_rgba[mat, :3] = np.clip(model.mat_rgba[mat, :3] * mean_rgb, 0.0, 1.0)
+        changed.append(mat)
+    return changed
+
+
 def _distinct_points(points: np.ndarray, min_step_m: float = 1e-3) -> np.ndarray:
     """Drop points closer than ``min_step_m`` to the previous kept one.
 
@@ -86,6 +114,7 @@ class SceneView:
         # mjviser rescales the model's visual options in place; give it a private copy
         # so the episode's offscreen camera keeps rendering the model it was built for.
         self._model = copy.deepcopy(world.model)
+        flatten_textures_of_primitives(self._model)  # the blocks in their colours, not white
         self._snapshot = mujoco.MjData(self._model)
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (1.45, -0.95, 0.85)
@@ -99,6 +128,12 @@ class SceneView:
         self._grounded_cloud: viser.PointCloudHandle | None = None
         self._path: viser.SplineCatmullRomHandle | None = None
         self._path_axes: viser.BatchedAxesHandle | None = None
+        self._cloud_colors: np.ndarray | None = None
+        self.T_world_cam = np.eye(4)
+        """(4, 4) camera pose of the latest observation, world frame."""
+        self._stale_label: viser.LabelHandle | None = None
+        self.cloud_stale = False
+        """True once the arm moved after the cloud's observation (the cloud is greyed and labelled)."""
         self.visible = {"cloud": True, "grounded_cloud": False, "path": True}
         self.sync_robot()
 
@@ -122,7 +157,13 @@ class SceneView:
         k = obs.intrinsics
         fov_y = 2.0 * float(np.arctan2(k.height / 2.0, k.fy))
         thumb = np.ascontiguousarray(np.asarray(obs.rgb)[::THUMBNAIL_STRIDE, ::THUMBNAIL_STRIDE])
+        self._cloud_colors = colors
+        self.cloud_stale = False
+        self.T_world_cam = T
         with self._server.atomic():
+            if self._stale_label is not None:
+                self._stale_label.remove()
+                self._stale_label = None
             self._cloud = self._server.scene.add_point_cloud(
                 "/camera/cloud",
                 points,
@@ -144,6 +185,25 @@ class SceneView:
                 wxyz=wxyz,
                 position=T[:3, 3],
             )
+
+    def mark_cloud_stale(self, step: int) -> None:
+        """The arm moved since the cloud's observation: grey the cloud out and label it with its step.
+
+        The loop publishes no point cloud after a motion (the next step's observation brings
+        the fresh one), so the pre-motion points are kept, visibly from before, not as current.
+        """
+        if self._cloud is None or self._cloud_colors is None or self.cloud_stale:
+            return
+        grey = (0.35 * self._cloud_colors.astype(np.float32) + 0.65 * 170.0).astype(np.uint8)
+        self.cloud_stale = True
+        with self._server.atomic():
+            self._cloud.colors = grey
+            pts = np.asarray(self._cloud.points, dtype=np.float64).reshape(-1, 3)
+            centre = pts.mean(axis=0) if len(pts) else np.zeros(3)
+            self._stale_label = self._server.scene.add_label(
+                "/camera/cloud_stale", f"camera cloud from before step {step}'s motion",
+                position=(float(centre[0]), float(centre[1]), float(centre[2]) + 0.15),
+                visible=self.visible["cloud"])
 
     def show_path(self, Ts_world_tcp: np.ndarray | None) -> None:
         """Draw the planned TCP path (replacing the previous one).
@@ -216,7 +276,7 @@ class SceneView:
             raise ValueError(f"unknown layer {layer!r}; known: {sorted(self.visible)}")
         self.visible[layer] = visible
         handles = {
-            "cloud": (self._cloud, self._frustum),
+            "cloud": (self._cloud, self._frustum, self._stale_label),
             "grounded_cloud": (self._grounded_cloud,),
             "path": (self._path, self._path_axes),
         }[layer]

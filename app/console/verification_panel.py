@@ -67,6 +67,8 @@ class VerificationPanel(KindPanel):
             self.images = gui.add_image(PLACEHOLDER, label="Start | current | target", format="jpeg",
                                         jpeg_quality=85, visible=False)
             self.verdict = gui.add_markdown("_No verification yet._")
+            self.motion = gui.add_markdown("", visible=False)
+            """The step's executed motion and its duration (in view while the verdict is pending)."""
             self.confirm = self.approve_button(gui, "Confirm verdict",
                                                lambda: Decision("confirm", note="console: verdict confirmed"),
                                                color="green")
@@ -78,9 +80,18 @@ class VerificationPanel(KindPanel):
     def new_step(self, step: int) -> None:
         self.images.visible = False
         self.verdict.content = "_No verification yet._"
+        self.motion.visible = False
 
     def on_event(self, event: Any) -> None:
-        if event.kind == "verification":
+        if event.kind == "executed":
+            data = event.data
+            how = "completed" if data.get("completed") else "stopped" if data.get("stopped") else "ended"
+            err = data.get("final_tcp_error_m")
+            tail = f", final TCP error {1000 * float(err):.1f} mm" if err is not None else ""
+            self.motion.content = (f"_Step {event.step} motion {how} in "
+                                   f"{float(data.get('duration_s') or 0.0):.1f} s{tail}._")
+            self.motion.visible = True
+        elif event.kind == "verification":
             data = event.data
             self.images.image = side_by_side([data.get("start"), data.get("current"), data.get("target")],
                                              ["start", "current", "target"])
