@@ -21,6 +21,9 @@ Four measurements, each beside a reference taken in the same run on this machine
   the DOM click event, the server stamps the moment ``OperatorSession.decide``
   returns the decision. Median over the clicks. Reference: the same click on a bare
   viser server with one button whose callback only stamps.
+- ``visible_ack_ms``: the same clicks, to the moment the page shows the acknowledgement
+  (the approve button turned disabled in the DOM, seen by a ``MutationObserver``; both
+  stamps on the page's clock). Median over the clicks (12 by default). Target 500 ms.
 - ``viewers10_hz``: 10 websocket viewers (a child process speaking viser's wire
   protocol) connected while the console's pump pushes the full scene update; the
   rate of distinct updates each viewer receives, median over viewers. Reference: the
@@ -50,7 +53,8 @@ import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from app.bench_console_clicks import _free_port, measure_clicks
 from novaplan_core.errors import NovaPlanError
 
-TARGETS = {"update_ms": 5.0, "execution_hz": 30.0, "click_ack_ms": 150.0, "viewers10_hz": 20.0}
+TARGETS = {"update_ms": 5.0, "execution_hz": 30.0, "click_ack_ms": 150.0, "visible_ack_ms": 500.0,
+           "viewers10_hz": 20.0}
 """The issue's targets on a 2-core machine (update and click: at most; rates: at least)."""
 CONTROLLER_TICK_S = 1.0 / 60.0
 """Tick period of a watched step (``planning.loop.VIEWER_TICK_S``: ``EpisodeRunner`` uses it whenever
@@ -539,6 +543,7 @@ def run_console_benchmark(cfg: ConsoleBenchConfig | None = None, progress: Calla
         "update_ms": out["update"]["update_ms"],
         "execution_hz": out["execution"]["execution_hz"],
         "click_ack_ms": out["click"]["click_ack_ms"],
+        "visible_ack_ms": out["click"]["visible_ack_ms"],
         "viewers10_hz": out["viewers"]["viewers10_hz"],
         "reference": {
             "bare_update_ms": out["update"]["reference_bare_update_ms"],
@@ -560,6 +565,7 @@ def run_console_benchmark(cfg: ConsoleBenchConfig | None = None, progress: Calla
         "update_ms": result["update_ms"] <= TARGETS["update_ms"],
         "execution_hz": result["execution_hz"] >= TARGETS["execution_hz"],
         "click_ack_ms": result["click_ack_ms"] <= TARGETS["click_ack_ms"],
+        "visible_ack_ms": result["visible_ack_ms"] <= TARGETS["visible_ack_ms"],
         "viewers10_hz": result["viewers10_hz"] >= TARGETS["viewers10_hz"],
     }
     result["details"] = out

@@ -3,6 +3,11 @@
 A real viser button on a real ``ConsoleApp`` is clicked by playwright; the page stamps each click
 event and the server stamps when ``OperatorSession.decide`` returns; the page/server clock offset is
 measured and taken out. The reference is a bare viser button's round trip in the same page.
+
+``visible_ack_ms`` is what the operator sees: from the same click stamp to the moment the page's
+DOM shows the acknowledgement (the clicked approve button turns disabled: the server answered,
+disabled the panel and viser delivered that to the page), both stamps on the page's clock, taken by
+a ``MutationObserver`` in the page.
 """
 
 from __future__ import annotations
@@ -46,6 +51,19 @@ _STAMP_CLICKS = """() => {
   document.addEventListener("click", () => window.__clicks.push(performance.timeOrigin + performance.now()), true);
 }"""
 """Page-side stamp of every click event (capture phase: before React's handler), ms since the epoch."""
+_STAMP_DISABLED = """(name) => {
+  window.__disabled = [];
+  let was = null;
+  const check = () => {
+    const button = [...document.querySelectorAll("button")].find((b) => b.textContent.trim() === name);
+    const now = button ? button.disabled || button.getAttribute("data-disabled") === "true" : null;
+    if (now === true && was === false) window.__disabled.push(performance.timeOrigin + performance.now());
+    was = now;
+  };
+  check();
+  new MutationObserver(check).observe(document.body, { subtree: true, childList: true, attributes: true });
+}"""
+"""Page-side stamp of every enabled -> disabled change of the button labelled ``name``, ms since the epoch."""
 
 
 def _clock_offset_ms(page) -> float:
@@ -60,17 +78,21 @@ def _clock_offset_ms(page) -> float:
 
 
 def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfig, ready: Callable[[], None],
-                  disables: bool) -> tuple[list[float], float]:
+                  disables: bool, visible: list[float] | None = None, label: str = "") -> tuple[list[float], float]:
     """Click ``button`` warmup + timed times: (ms from the page's click stamp to the server's ack, clock offset ms).
 
     Args:
         ready: Called before each click; makes the server accept the next one.
         disables: The server disables the button on a click: wait for the page to show
             that before the next ``ready``, so no click lands on a stale enabled button.
+        visible: With ``disables``, gets each timed click's page-side click -> button shown disabled, ms.
+        label: The button's text (for the page-side observer of ``visible``).
     """
     from playwright.sync_api import expect
 
     page.evaluate(_STAMP_CLICKS)
+    if visible is not None:
+        page.evaluate(_STAMP_DISABLED, label)
     offset = _clock_offset_ms(page)
     out = []
     for k in range(cfg.warmup_clicks + cfg.clicks):
@@ -88,11 +110,20 @@ def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfi
             out.append(1e3 * t_ack - (stamps[-1] - offset))
         if disables:
             expect(button).to_be_disabled(timeout=CLICK_TIMEOUT_S * 1e3)
+            if visible is not None and k >= cfg.warmup_clicks:
+                shown = page.evaluate("() => window.__disabled")
+                if not shown or shown[-1] < stamps[-1]:
+                    raise NovaPlanError(f"click {k + 1}: the page's observer saw no disabled approve button")
+                visible.append(shown[-1] - stamps[-1])
     return out, offset
 
 
-def _console_clicks(page, cfg: ConsoleBenchConfig, runs_root: Path) -> tuple[list[float], float, float]:
-    """Approve clicks on the real console; returns (ack ms per click, clock offset ms, page load s)."""
+def _console_clicks(page, cfg: ConsoleBenchConfig, runs_root: Path,
+                    visible: list[float] | None = None) -> tuple[list[float], float, float]:
+    """Approve clicks on the real console; returns (ack ms per click, clock offset ms, page load s).
+
+    ``visible`` gets each click's page-side click -> acknowledgement shown, ms.
+    """
     from app.console import ConsoleApp
     from novaplan_core.supervisor import Decision, DecisionRequest
 
@@ -129,7 +160,8 @@ def _console_clicks(page, cfg: ConsoleBenchConfig, runs_root: Path) -> tuple[lis
         expect(page.get_by_text("You control this console.")).to_be_visible(timeout=PAGE_LOAD_TIMEOUT_MS)
         worker = threading.Thread(target=episode_side, name="bench-decisions", daemon=True)
         worker.start()
-        acks_ms, offset = _click_series(page, approve, acks, cfg, want.release, disables=True)
+        acks_ms, offset = _click_series(page, approve, acks, cfg, want.release, disables=True, visible=visible,
+                                        label="Approve top rollout")
         return acks_ms, offset, load_s
     finally:
         done.set()
@@ -164,7 +196,8 @@ def measure_clicks(cfg: ConsoleBenchConfig) -> dict:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=list(CHROMIUM_ARGS))
         try:
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            console, offset, load_s = _console_clicks(page, cfg, Path(tmp) / "runs")
+            shown: list[float] = []
+            console, offset, load_s = _console_clicks(page, cfg, Path(tmp) / "runs", visible=shown)
             page.close()
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
             bare = _bare_clicks(page, cfg)
@@ -172,6 +205,7 @@ def measure_clicks(cfg: ConsoleBenchConfig) -> dict:
             browser.close()
     ms, ref = statistics.median(console), statistics.median(bare)
     return {"click_ack_ms": round(ms, 1), "click_ack_all_ms": [round(v, 1) for v in console],
+            "visible_ack_ms": round(statistics.median(shown), 1), "visible_ack_all_ms": [round(v, 1) for v in shown],
             "reference_bare_button_ms": round(ref, 1), "click_over_bare": round(ms / ref, 2) if ref > 0 else None,
             "clicks": len(console), "console_page_load_s": round(load_s, 1),
             "page_minus_server_clock_ms": round(offset, 2)}

@@ -15,7 +15,7 @@ from tests.helpers import CHROMIUM
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-KEYS = ("update_ms", "execution_hz", "click_ack_ms", "viewers10_hz")
+KEYS = ("update_ms", "execution_hz", "click_ack_ms", "visible_ack_ms", "viewers10_hz")
 
 
 def test_cli_registers_the_console_suite() -> None:
@@ -38,6 +38,8 @@ def test_quick_console_benchmark_reports_the_four_numbers() -> None:
     assert result["update_ms"] == details["update"]["update_ms"]
     assert result["execution_hz"] == details["execution"]["execution"]["hz"]
     assert result["click_ack_ms"] == details["click"]["click_ack_ms"]
+    assert result["visible_ack_ms"] == details["click"]["visible_ack_ms"]
+    assert len(details["click"]["visible_ack_all_ms"]) == cfg.clicks  # one page-side stamp pair per timed click
     assert result["viewers10_hz"] == details["viewers"]["viewers"]["hz"]
     for key in KEYS:
         value = result[key]
