@@ -23,12 +23,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import viser
+from viser._messages import GuiUpdateMessage  # per-client property updates (no public API for them)
 
 log = logging.getLogger(__name__)
 
-VIEWER_NOTE = "**Viewer — read only.** Paste the control token and press *Take control* to decide."
+VIEWER_NOTE = ("**Viewer — read only.** The decision controls are greyed out in this browser: paste the "
+               "control token and press *Take control* to decide. E-STOP works for everyone.")
 CONTROLLER_NOTE = "**You control this console.** Other browsers only watch."
-TAKEN_NOTE = "**Viewer — read only.** Another operator controls this console."
+TAKEN_NOTE = ("**Viewer — read only.** The decision controls are greyed out in this browser: another "
+              "operator controls this console. E-STOP works for everyone.")
 
 
 @dataclass
@@ -58,6 +61,7 @@ class ControlGate:
         self._lock = threading.Lock()
         self._controller: int | None = None
         self._clients: dict[int, _ClientControls] = {}
+        self._lockable: Callable[[], list[Any]] = list
         server.on_client_connect(self._connected)
         server.on_client_disconnect(self._disconnected)
 
@@ -116,6 +120,39 @@ class ControlGate:
 
         handle.on_update(on_update)
 
+    # -- viewers see the decision controls disabled ----------------------------------------------
+
+    def set_lockable(self, handles: Callable[[], list[Any]]) -> None:
+        """The shared GUI controls that decide (``handles()`` lists them); viewers see them disabled."""
+        self._lockable = handles
+        self.sync_viewers()
+
+    def sync_viewers(self) -> None:
+        """Send each viewer's browser ``disabled`` for every decision control, the controller the real state.
+
+        viser's GUI is shared, so a control enabled for the controller is enabled in every
+        browser; this overrides the property in the viewers' pages only (the server's state,
+        and what the controller sees, is unchanged). Call it after controls are enabled.
+        """
+        handles = [h for h in self._lockable() if getattr(h, "_impl", None) is not None]
+        clients = self._server.get_clients()
+        with self._lock:
+            controller = self._controller
+        for client_id in list(self._clients):
+            client = clients.get(client_id)
+            connection = getattr(client, "_websock_connection", None)
+            if connection is None:
+                continue
+            for h in handles:
+                locked = True if client_id != controller else bool(h.disabled)
+                if client_id != controller and h.disabled:
+                    continue  # disabled for everyone already
+                try:
+                    connection.queue_message(GuiUpdateMessage(h._impl.uuid, {"disabled": locked}))
+                except Exception:  # the client went away
+                    log.debug("could not lock the controls of client %d", client_id, exc_info=True)
+                    break
+
     # -- per-client widgets ---------------------------------------------------------------------
 
     def _note_for(self, client_id: int) -> str:
@@ -136,6 +173,7 @@ class ControlGate:
         self._clients[client.client_id] = controls
         take.on_click(lambda _: self._take_clicked(client))
         release.on_click(lambda _: self.release(client.client_id))
+        self.sync_viewers()
 
     def _take_clicked(self, client: viser.ClientHandle) -> None:
         controls = self._clients.get(client.client_id)
@@ -157,6 +195,7 @@ class ControlGate:
             self._refresh_notes()
 
     def _refresh_notes(self) -> None:
+        self.sync_viewers()
         for client_id, controls in list(self._clients.items()):
             try:
                 is_controller = self.controller_id == client_id
