@@ -136,7 +136,7 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
             _wait_enabled(execute, app, "'Execute motion'")
             if app.session.pending is None or app.session.pending.kind != "approve_motion":
                 pytest.fail(f"'Execute motion' enabled but the session waits for {app.session.pending!r}")
-            expect(approve).to_be_disabled()
+            expect(approve).to_be_hidden()  # the answered rollout choice folds: its buttons leave the page
             execute.click()
 
             wait_for(lambda: float(np.max(np.abs(_arm_q(app) - q_before))) > MIN_JOINT_CHANGE_RAD,
