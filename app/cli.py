@@ -10,6 +10,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import re
 import signal
 import sys
 import threading
@@ -138,6 +139,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
     if args.episodes < 1:
         raise NovaPlanError(f"--episodes={args.episodes} must be >= 1")
+    from novaplan_core.sim.injection import parse_injections
+
+    parse_injections(args.inject)  # a bad --inject is refused before any world loads
     world: SimWorld | None = None
     episodes = []
     interrupted = threading.Event()
@@ -344,7 +348,24 @@ def _add_model_flags(sp: argparse.ArgumentParser) -> None:
                     help="CPU threads torch may use (default: torch's own, one per core)")
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Epilogs as written, and every option's default in its help unless the help already names it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not action.option_strings or action.nargs == 0 or action.default is argparse.SUPPRESS:
+            return text  # positionals, flags, --help
+        unset = action.default in (None, [])
+        value = action.default
+        shown = "none" if unset else str(int(value) if isinstance(value, float) and value.is_integer() else value)
+        # Already said: "default X" / "default: X", or a None default the help explains in words.
+        said = re.search(r"default:? " + re.escape(shown), text) or (unset and "default" in text.lower())
+        return text if said else f"{text} (default: {shown})"
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from novaplan_core.sim.tasks import TASKS
+
     p = argparse.ArgumentParser(
         prog="novaplan", epilog=REAL_MODELS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="NovaPlan operator console and core: closed-loop video-language planning, "
@@ -354,7 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--task", default="block_stacking", help="task of the simulated suite (default: block_stacking)")
+        sp.add_argument("--task", default="block_stacking", metavar="TASK",
+                        help="task of the simulated suite, one of: " + ", ".join(sorted(TASKS))
+                             + " (default: block_stacking)")
         sp.add_argument("--seed", type=int, default=0, help="seed of the first episode; layouts and rollouts follow it")
         sp.add_argument("--goal", default=None, metavar="TEXT",
                         help="the goal in your own words, on --task's scene (default: the task's own goal); the "
@@ -397,13 +420,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="--robot handoff: seconds to wait for the robot's READY per step (default 600)")
 
     run = sub.add_parser("run", help="run autonomous episodes headless (auto-approving supervisor)",
-                         epilog=REAL_MODELS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+                         epilog=REAL_MODELS_HELP, formatter_class=_HelpFormatter)
     common(run)
     run.add_argument("--episodes", type=int, default=1, help="number of episodes (seeds seed, seed+1, ...)")
     run.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
     run.set_defaults(func=cmd_run)
 
-    con = sub.add_parser("console", help="start the viser operator console on the simulated world")
+    con = sub.add_parser("console", help="start the viser operator console on the simulated world",
+                         formatter_class=_HelpFormatter)
     common(con)
     con.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")
