@@ -32,8 +32,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import time
 import uuid
 from dataclasses import dataclass
@@ -44,6 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from novaplan_core.atomic import atomic_write_bytes, atomic_write_json
 from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import BackendPayloadError, BackendTimeout, ConfigError
 from novaplan_core.types import Observation
@@ -112,26 +111,6 @@ class HandoffRequest:
 
 def _utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same directory and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """``atomic_write_bytes`` of indented JSON."""
-    atomic_write_bytes(path, json.dumps(obj, indent=2).encode())
 
 
 def _write_npy_once(path: Path, array: np.ndarray) -> str:

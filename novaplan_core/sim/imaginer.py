@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import threading
 from collections import OrderedDict
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -23,6 +24,21 @@ rest on. More than 1 also needs ``sim.render`` to release its EGL context after 
 unpatched, a context stays current on the thread that used it last and other threads fail."""
 IMAGINED_MEMORY = 256
 """Last frames the simulated imaginer remembers the scene state of (for first-last-frame recovery)."""
+
+
+def last_frame_qpos(scene: Any, qpos: np.ndarray, rollout: Rollout) -> np.ndarray:
+    """(nq,) the scene state a simulated rollout's last frame shows: ``qpos`` (its first frame's) with
+    every moved object and drawer where the video model's own record leaves it."""
+    side = rollout.sidecar or {}
+    q = np.array(qpos, dtype=float)
+    for name, poses in (side.get("object_poses_world") or {}).items():
+        if name in scene.free_qpos_adr and poses:
+            adr = scene.free_qpos_adr[name]
+            q[adr:adr + 7] = poses[-1]
+    for name, openings in (side.get("drawer_opening_m") or {}).items():
+        if name in scene.slide_qpos_adr and openings:
+            q[scene.slide_qpos_adr[name]] = openings[-1]
+    return q
 
 
 class SimImaginer:
@@ -56,16 +72,7 @@ class SimImaginer:
 
     def _remember(self, state: mujoco.MjData, rollout: Rollout) -> None:
         """The scene state the rollout's last frame shows (for first-last-frame conditioning on it)."""
-        side = rollout.sidecar or {}
-        scene = self.video.world.scene
-        q = np.array(state.qpos, dtype=float)
-        for name, poses in (side.get("object_poses_world") or {}).items():
-            if name in scene.free_qpos_adr and poses:
-                adr = scene.free_qpos_adr[name]
-                q[adr:adr + 7] = poses[-1]
-        for name, openings in (side.get("drawer_opening_m") or {}).items():
-            if name in scene.slide_qpos_adr and openings:
-                q[scene.slide_qpos_adr[name]] = openings[-1]
+        q = last_frame_qpos(self.video.world.scene, state.qpos, rollout)
         with self._lock:
             self._imagined[self._key(rollout.frames[-1])] = q
             while len(self._imagined) > IMAGINED_MEMORY:

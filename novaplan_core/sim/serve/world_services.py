@@ -31,6 +31,7 @@ from novaplan_core.perception.segmentation import masks_video
 from novaplan_core.planning.images import flow_image as draw_flow_image
 from novaplan_core.sim.action_text import find_objects
 from novaplan_core.sim.hand_estimator import SimHandEstimator
+from novaplan_core.sim.imaginer import last_frame_qpos
 from novaplan_core.sim.serve.memory import Remembered, RolloutMemory
 from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
@@ -160,22 +161,8 @@ class SimServices:
         self._rollout_ids += 1
         rollout = self.video.generate(state, proposal, job.seed, num_frames=job.num_frames,
                                       rollout_id=self._rollout_ids, fps=job.fps, target_state=target)
-        self.memory.add(rollout, self._last_qpos(state, rollout))
+        self.memory.add(rollout, last_frame_qpos(self.world.scene, state.qpos, rollout))
         return rollout
-
-    def _last_qpos(self, state: Any, rollout: Rollout) -> np.ndarray:
-        """The scene state the rollout's last frame shows (from the simulator's own record)."""
-        scene = self.world.scene
-        q = np.array(state.qpos, dtype=float)
-        side = rollout.sidecar or {}
-        for name, poses in (side.get("object_poses_world") or {}).items():
-            if name in scene.free_qpos_adr and poses:
-                adr = scene.free_qpos_adr[name]
-                q[adr:adr + 7] = poses[-1]
-        for name, openings in (side.get("drawer_opening_m") or {}).items():
-            if name in scene.slide_qpos_adr and openings:
-                q[scene.slide_qpos_adr[name]] = openings[-1]
-        return q
 
     def find(self, frames: np.ndarray, what: str) -> Remembered:
         """The rendered rollout behind ``frames``.
