@@ -64,6 +64,11 @@ class RolloutPanel:
                 jpeg_quality=85,
                 visible=False,
             )
+            self.open_viewer = server.gui.add_button(
+                "Open rollout viewer", visible=False,
+                hint="The grid at full resolution and every candidate's video, flow and score (this browser).")
+            self.ack = server.gui.add_markdown("", visible=False)
+            """The latest rescore acknowledgement or result."""
             self._scores = server.gui.add_markdown("_No candidates scored yet._")
             self._flow_caption = server.gui.add_markdown("", visible=False)
             self.flow = server.gui.add_image(
@@ -82,6 +87,12 @@ class RolloutPanel:
         self._proposal.content = f"_No rollouts for step {step} yet._"
         self._scores.content = "_No candidates scored yet._"
         self.grid.visible = self.flow.visible = self._flow_caption.visible = False
+        self.open_viewer.visible = self.ack.visible = False
+
+    def show_ack(self, line: str) -> None:
+        """Show an acknowledgement (a rescore requested, its new score) under the viewer button."""
+        self.ack.content = f"**{line}**"
+        self.ack.visible = True
 
     def show_scored(
         self,
@@ -104,6 +115,7 @@ class RolloutPanel:
             self._proposal.content = f"**Proposal:** {action}  \n_tracking:_ {track}"
         self.grid.image = np.ascontiguousarray(grid_image)
         self.grid.visible = True
+        self.open_viewer.visible = True
         self._flows = {
             int(_field(s, "rollout_id", i)): np.asarray(f)
             for i, (s, f) in enumerate(zip(scores, flow_images, strict=False))

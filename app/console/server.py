@@ -31,13 +31,16 @@ from app.console.flow_panel import FlowPanel
 from app.console.goal_box import GoalBox
 from app.console.grasp_panel import GraspPanel
 from app.console.grasp_view import GraspView, key_configurations
+from app.console.hand_view import HandView
 from app.console.panel_base import KindPanel
 from app.console.proposal_panel import ProposalPanel
 from app.console.pump import UiPump
 from app.console.recovery_panel import RecoveryPanel
 from app.console.replay import ReplayPanel
 from app.console.rollout_panel import RolloutPanel, top_rollout_id
+from app.console.rollout_viewer import RecordingImaginer, RolloutViewer
 from app.console.scene_view import SceneView, add_layer_controls
+from app.console.shortcuts import Shortcuts
 from app.console.status import ConsoleStatus, RolloutProgressView
 from app.console.verification_panel import VerificationPanel
 from app.console.ws_guard import ClientCounter, guarded_viser_server
@@ -143,6 +146,9 @@ class ConsoleApp:
         self._control: ControlGate | None = None
         self._panels: dict[str, KindPanel] = {}
         self._grasp_view: GraspView | None = None
+        self._viewer: RolloutViewer | None = None
+        self._hand_view: HandView | None = None
+        self._recorder: RecordingImaginer | None = None
         self._runner: EpisodeRunner | None = None
         self._thread: threading.Thread | None = None
         self._result: EpisodeResult | None = None
@@ -257,15 +263,23 @@ class ConsoleApp:
         panels.append(RolloutChoicePanel(server, submit=submit, gate=gate, control=control,
                                          on_candidate=lambda rid: self._pump.post(("candidate", rid))))
         self._rollouts = RolloutPanel(server)
+        panels[-1].follow(self._rollouts.folder)  # the grid moves up with the rollout choice
+        self._viewer = self._rollout_viewer(server, panels[-1], control)
+        self._hand_view = HandView(server)
         panels += [
             FlowPanel(server, submit=submit, gate=gate),
             GraspPanel(server, self._grasp_view, submit=submit, gate=gate, control=control),
-        panels[-1].follow(self._rollouts.folder)  # the grid moves up with the rollout choice
             MotionPanel(server, submit=submit, gate=gate),
             VerificationPanel(server, submit=submit, gate=gate),
             RecoveryPanel(server, submit=submit, gate=gate, control=control),
         ]
         self._panels = {p.kind: p for p in panels}
+        grasps = self._grasp_view
+        self._shortcuts = Shortcuts(server, lambda: self._panels, control, self.estop, grasps.next_kept,
+                                    order=self._decisions.control_order + 0.05)
+        decisions = self._decisions
+        control.set_lockable(lambda: [h for p in self._panels.values() for h in p.controls]
+                             + [decisions.abort, decisions.pause, decisions.auto_approve, decisions.start])
         for panel in panels:  # the pending decision's folder moves up under the status line
             panel.pending_order = self._decisions.pending_order
         self._replay = ReplayPanel(server, self._runs_root, self._world.model)
@@ -302,6 +316,7 @@ class ConsoleApp:
             from novaplan_core.sim.tasks import make_task
 
             task = self._task_with_goal(make_task(self._task_name, self._seed))
+            self._recorder = RecordingImaginer(self._world.default_imaginer())  # the viewer's videos
             self._runner = EpisodeRunner(
                 self._world,
                 task,
@@ -312,6 +327,7 @@ class ConsoleApp:
                 listeners=[self._on_event],
                 realtime_factor=self._realtime_factor,
                 grasp_proposer=self._grasp_proposer,
+                imaginer=self._recorder,
                 segmenter=self._segmenter,
                 injections=self._injections,
             )
@@ -391,6 +407,8 @@ class ConsoleApp:
 
         join_rollout_workers()  # rollouts a stopped batch left running: joined, not abandoned
         self._pump.stop()
+        if self._viewer is not None:
+            self._viewer.close()
         if self._api is not None:
             self._api.stop()
         if self._server is not None:
@@ -444,6 +462,8 @@ class ConsoleApp:
             self._decisions.show_request(request)
             for panel in self._panels.values():
                 panel.show_request(request)
+            if self._control is not None:
+                self._control.sync_viewers()  # viewers see the newly enabled controls greyed out
         elif kind == "candidate":
             self._rollouts.show_candidate_flow(int(value))
         elif kind == "episode_end":
@@ -461,6 +481,10 @@ class ConsoleApp:
             panel.show_event(event)
         if event.kind == "observation":
             rollouts.new_step(event.step)
+            if self._viewer is not None:
+                self._viewer.new_step(event.step)
+            if self._hand_view is not None:
+                self._hand_view.clear()
             scene.clear_path()  # the last step's planned path is not this step's
             scene.show_observation(data["obs"])
             scene.sync_robot()
@@ -478,21 +502,57 @@ class ConsoleApp:
                 scores,
                 data.get("proposal"),
             )
+            if self._viewer is not None:
+                ids = [int(getattr(s, "rollout_id", i)) for i, s in enumerate(scores)]
+                frames = self._recorder.take_batch(ids) if self._recorder is not None else {}
+                self._viewer.show_scored(event.step, data["grid_image"], list(data.get("flow_images", [])),
+                                         scores, frames)
             scene.clear_path()
         elif event.kind == "grounded":
             if data.get("flow_image") is not None:
                 rollouts.show_grounded_flow(data["flow_image"])
             scene.show_path(data.get("Ts_world_tcp"))
             scene.show_grounded_cloud(data.get("points_world"), data.get("colors"))
+            if self._hand_view is not None and data.get("hand_flow") is not None:
+                self._hand_view.show(data["hand_flow"], data.get("hand_track"), scene.T_world_cam, step=event.step)
         elif event.kind == "trajectory_planned":
             self._show_motion(data)
-        elif event.kind == "executed" and self._grasp_view is not None:
-            self._grasp_view.clear_ghost()
+        elif event.kind == "executed":
+            if self._grasp_view is not None:
+                self._grasp_view.clear_ghost()
+            scene.mark_cloud_stale(event.step)  # the arm moved: the cloud is from before
+            scene.sync_robot()
+        elif event.kind == "verification" and data.get("after") is not None:
+            scene.show_observation(data["after"])  # a loop that publishes the post-motion observation
         elif event.kind in ("episode_done", "error", "aborted"):
             self._disable_decisions()
             scene.sync_robot()
         else:
             scene.sync_robot()
+
+    def _rollout_viewer(self, server: viser.ViserServer, choice: KindPanel, control: ControlGate) -> RolloutViewer:
+        """The rollout viewer window, its button in the Rollouts folder, and the rescore acknowledgements."""
+        rollouts = self._rollouts
+
+        def answer(event: Any, decision: Decision) -> bool:
+            if choice.request is None or not answer_gate(control, event):
+                return False
+            if isinstance(choice, RolloutChoicePanel) and decision.rollout_id is not None:
+                choice.rollout.value = str(decision.rollout_id)  # type: ignore[misc]  # the panel shows it too
+            choice.answer(event, lambda: decision)
+            return True
+
+        viewer = RolloutViewer(server, answer, on_ack=rollouts.show_ack if rollouts is not None else None,
+                               may_decide=control.allows)
+        if rollouts is not None:
+            rollouts.open_viewer.on_click(lambda event: viewer.open(event.client) if event.client else None)
+        if isinstance(choice, RolloutChoicePanel):
+            def rescored_in_panel(event: Any) -> None:
+                if control.allows(getattr(event, "client_id", None)) and str(choice.rollout.value).isdigit():
+                    viewer.request_rescore_ack(int(choice.rollout.value))
+
+            choice.rescore.on_click(rescored_in_panel)
+        return viewer
 
     def _show_motion(self, data: dict) -> None:
         motion = self._panels.get("approve_motion")
