@@ -24,7 +24,7 @@ def filters_markdown(filters: dict | None, drawn: dict[str, int] | None = None) 
     removed = {k: v for k, v in filters.items() if k not in ("candidates", "kept")}
     parts = ", ".join(f"{k} {v}" for k, v in removed.items()) or "none"
     text = (f"**{filters.get('candidates', '?')} candidates**, {filters.get('kept', '?')} kept "
-            f"(wireframes coloured by score, bar below; blue = selected)  \n"
+            f"(wireframes coloured by score, bar below; magenta = selected)  \n"
             f"Removed (grey when shown): {parts}")
     if drawn is not None:
         text += f"  \n_Drawn: {drawn.get('kept', 0)} kept, {drawn.get('filtered', 0)} filtered-out._"

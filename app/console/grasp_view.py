@@ -5,7 +5,7 @@ stem along the approach, the palm bar across the opening, two fingers), every wi
 of a group in ONE batched line-segment primitive. The kept ones are coloured by their
 S_total from red (lowest of the set) through yellow to green (highest), only the best
 ``top_k`` by default; the filtered-out ones in grey on request; the selected one thick
-and blue on top. A line primitive cannot be clicked in viser, so each kept wireframe
+and magenta on top. A line primitive cannot be clicked in viser, so each kept wireframe
 carries a small knob at its palm (one batched mesh, same colours): clicking a knob
 reports that candidate's index (viser sends the instance index of a clicked batched mesh).
 
@@ -39,7 +39,8 @@ SELECTED_THICKNESS_M = 0.004
 KNOB_RADIUS_M = 0.005
 """Radius of the clickable knob at each kept wireframe's palm, metres."""
 GREY = (150, 150, 150)
-CHOSEN_BLUE = (40, 110, 255)
+SELECTED_MAGENTA = (255, 0, 255)
+"""Colour of the selected wireframe: apart from the red-yellow-green score scale and from the blue block."""
 GHOST_CYAN = (80, 220, 255)
 
 _BASE_PALM_Z = box_centres(0.06)[0, 4, 2] + BOX_HALVES[4, 2]
@@ -94,7 +95,7 @@ def score_legend_html(lo: float, hi: float) -> str:
             "background:linear-gradient(to right,rgb(230,0,34),rgb(230,230,34),rgb(0,230,34))'></div>"
             f"<div style='display:flex;justify-content:space-between'><span>{lo:.3f}</span>"
             f"<span>{hi:.3f}</span></div>"
-            "<span style='color:rgb(40,110,255)'>&#9632;</span> selected &nbsp; "
+            "<span style='color:rgb(255,0,255)'>&#9632;</span> selected &nbsp; "
             "<span style='color:rgb(150,150,150)'>&#9632;</span> filtered out (on request)</div>")
 
 
@@ -141,7 +142,7 @@ class GraspView:
         self.top_k = TOP_K_DEFAULT
         """How many of the best kept candidates are drawn."""
         self.selected: int | None = None
-        """Candidate index drawn as selected (blue, thick), None for none or the top-down fallback."""
+        """Candidate index drawn as selected (magenta, thick), None for none or the top-down fallback."""
         self.on_pick: Callable[[int, Any], None] | None = None
         """Called with (candidate index, viser click event) when a kept candidate is clicked."""
         self._ghost_data = mujoco.MjData(world.model)
@@ -245,7 +246,7 @@ class GraspView:
         if T_world_tcp is None:
             return
         self._chosen = self._server.scene.add_line_segments(
-            "/grasps/chosen", wireframes_world(np.asarray(T_world_tcp), self._wire), colors=CHOSEN_BLUE,
+            "/grasps/chosen", wireframes_world(np.asarray(T_world_tcp), self._wire), colors=SELECTED_MAGENTA,
             thickness=SELECTED_THICKNESS_M)
 
     def candidate_pose(self, index: int) -> np.ndarray | None:

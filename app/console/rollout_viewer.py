@@ -177,6 +177,13 @@ class RolloutViewer:
                 _close(viewer)
                 self.open(client)
 
+    def close_all(self) -> None:
+        """Close every open viewer (the rollout choice is over: the next panels need the 3D view)."""
+        with self._lock:
+            clients, self._clients = self._clients, {}
+        for viewer in clients.values():
+            _close(viewer)
+
     def frame_count(self) -> int:
         """Frames on the shared scrubber (the longest candidate video; 1 when none is recorded)."""
         with self._lock:

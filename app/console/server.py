@@ -464,6 +464,8 @@ class ConsoleApp:
                 panel.show_request(request)
             if self._control is not None:
                 self._control.sync_viewers()  # viewers see the newly enabled controls greyed out
+            if self._viewer is not None and request is not None and request.kind != "choose_rollout":
+                self._viewer.close_all()  # the rollout is chosen: give the 3D view back
         elif kind == "candidate":
             self._rollouts.show_candidate_flow(int(value))
         elif kind == "episode_end":
