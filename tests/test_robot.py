@@ -19,7 +19,7 @@ from novaplan_core.robot.ik import pose_error, solve_ik
 from novaplan_core.robot.kinematics import FRAME_NAMES, LINK_NAMES, Fr3Kinematics
 from novaplan_core.robot.safety import check_trajectory, require_safe
 from novaplan_core.robot.trajectory import JointTrajectory, hold, plan_joint_trajectory
-from novaplan_core.sim import fr3
+from novaplan_core.robot_model import description as fr3
 from novaplan_core.sim.fr3 import HOME_QPOS, JOINT_LOWER, JOINT_UPPER
 
 CFG = MotionConfig()
