@@ -56,14 +56,16 @@ _STAMP_DISABLED = """(name) => {
   let was = null;
   const check = () => {
     const button = [...document.querySelectorAll("button")].find((b) => b.textContent.trim() === name);
-    const now = button ? button.disabled || button.getAttribute("data-disabled") === "true" : null;
+    // disabled, or gone: an answered panel folds to its state line, which takes the button out
+    const now = button ? button.disabled || button.getAttribute("data-disabled") === "true" : true;
     if (now === true && was === false) window.__disabled.push(performance.timeOrigin + performance.now());
     was = now;
   };
   check();
   new MutationObserver(check).observe(document.body, { subtree: true, childList: true, attributes: true });
 }"""
-"""Page-side stamp of every enabled -> disabled change of the button labelled ``name``, ms since the epoch."""
+"""Page-side stamp of every change of the button labelled ``name`` from enabled to disabled or gone, ms since
+the epoch."""
 
 
 def _clock_offset_ms(page) -> float:
@@ -91,8 +93,7 @@ def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfi
     from playwright.sync_api import expect
 
     page.evaluate(_STAMP_CLICKS)
-    if visible is not None:
-        page.evaluate(_STAMP_DISABLED, label)
+    page.evaluate(_STAMP_DISABLED, label)
     offset = _clock_offset_ms(page)
     out = []
     for k in range(cfg.warmup_clicks + cfg.clicks):
@@ -108,8 +109,8 @@ def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfi
             raise NovaPlanError("the page recorded no click event")
         if k >= cfg.warmup_clicks:
             out.append(1e3 * t_ack - (stamps[-1] - offset))
-        if disables:
-            expect(button).to_be_disabled(timeout=CLICK_TIMEOUT_S * 1e3)
+        if disables:  # the page shows the click answered: the button disabled, or folded away with its panel
+            page.wait_for_function("(n) => window.__disabled.length > n", arg=k, timeout=CLICK_TIMEOUT_S * 1e3)
             if visible is not None and k >= cfg.warmup_clicks:
                 shown = page.evaluate("() => window.__disabled")
                 if not shown or shown[-1] < stamps[-1]:
