@@ -195,11 +195,12 @@ def test_viewer_without_the_token_cannot_decide(tmp_path: Path) -> None:
             # A viewer types a different action, then approves: neither may reach the session.
             panel = app.panels["review_proposal"]
             before = panel.action.value
+            # The viewer's page shows the decision controls disabled (issue 16); force the clicks anyway
+            # (what a script in the page could do): the server must still ignore them.
             approve = viewer.get_by_role("button", name="Approve proposal")
-            _wait(approve.is_enabled, "'Approve proposal' on the viewer's page", app)
-            _fill(viewer, "Proposal action", "Knock the tower over.")
-            approve.click(timeout=UI_CEILING_MS)
-            viewer.get_by_role("button", name="Abort", exact=True).click(timeout=UI_CEILING_MS)
+            _wait(approve.is_disabled, "'Approve proposal' disabled on the viewer's page", app)
+            approve.click(timeout=UI_CEILING_MS, force=True)
+            viewer.get_by_role("button", name="Abort", exact=True).click(timeout=UI_CEILING_MS, force=True)
             time.sleep(VIEWER_WAIT_S)
             assert app.session.pending is request, "a viewer's click answered the pending request"
             assert app.control.controller_id == controller_id
