@@ -98,9 +98,11 @@ def load_fr3_spec() -> tuple[mujoco.MjSpec, str]:
         spec = _menagerie_spec()
         return spec, "menagerie"
     except Exception as exc:  # no cache, no network, or no package: fall back
+        first = (str(exc).splitlines() or [type(exc).__name__])[0]
         log.warning(
-            "mujoco_menagerie franka_fr3 unavailable (%s); using the built-in FR3 "
-            "(published kinematics, primitive geometry)", str(exc).splitlines()[0][:160],
+            "mujoco_menagerie franka_fr3 unavailable (%s); using the built-in FR3 (published kinematics, "
+            "primitive geometry). To use the real meshes offline, set MENAGERIE_ROOT to a local copy of "
+            "mujoco_menagerie (a folder containing franka_fr3/)", first,
         )
         return _builtin_spec(), "builtin"
 
