@@ -10,7 +10,8 @@ from novaplan_core.perception.segmentation import colour_mask
 from novaplan_core.robot.controller import SimArmController
 from novaplan_core.robot.kinematics import Fr3Kinematics
 from novaplan_core.robot.trajectory import plan_joint_trajectory
-from novaplan_core.sim import fr3
+from novaplan_core.robot_model import description as fr3
+from novaplan_core.robot_model.fr3 import HOME_QPOS
 from novaplan_core.sim.scene import BLOCK_SIZE, GRIPPER_STROKE, compile_scene
 from novaplan_core.sim.world import SimWorld
 
@@ -38,9 +39,9 @@ def test_builtin_fallback_when_menagerie_is_missing(monkeypatch, caplog):
     assert sum("built-in FR3" in r.message for r in caplog.records) == 1
     kin = Fr3Kinematics(scene.model)
     d = mujoco.MjData(scene.model)
-    d.qpos[scene.arm_qpos_adr] = fr3.HOME_QPOS
+    d.qpos[scene.arm_qpos_adr] = HOME_QPOS
     mujoco.mj_forward(scene.model, d)
-    assert np.allclose(kin.fk(fr3.HOME_QPOS)[:3, 3], d.site_xpos[scene.tcp_site_id], atol=1e-9)
+    assert np.allclose(kin.fk(HOME_QPOS)[:3, 3], d.site_xpos[scene.tcp_site_id], atol=1e-9)
 
 
 def test_camera_projects_block_centres_onto_their_pixels(world):
