@@ -9,7 +9,7 @@ lives in ``FIELDS`` so a server variant is one edit away):
   drops the connection instead of filling memory). Numpy arrays travel as msgpack-numpy's
   records (the server calls ``msgpack_numpy.patch()``): a map ``{b"nd": True, b"type":
   "<f4", b"kind": b"", b"shape": [G, 4, 4], b"data": <bytes>}``. This client writes and
-  reads those records itself and never calls ``msgpack_numpy.decode``, which unpickles
+  reads those records itself and never calls msgpack-numpy's decoder, which unpickles
   records of kind ``b"O"`` (code from the network). ``unpack`` builds arrays only from
   an allow-listed numeric dtype, a shape of non-negative integers and exactly
   ``prod(shape) * itemsize`` data bytes (``numpy.frombuffer``); anything else is a
