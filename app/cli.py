@@ -364,7 +364,7 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from novaplan_core.sim.tasks import TASKS
+    from novaplan_core.tasks import DECLARATIONS  # the core's task names: the parser loads no simulator
 
     p = argparse.ArgumentParser(
         prog="novaplan", epilog=REAL_MODELS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -376,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--task", default="block_stacking", metavar="TASK",
-                        help="task of the simulated suite, one of: " + ", ".join(sorted(TASKS))
+                        help="task of the simulated suite, one of: " + ", ".join(sorted(DECLARATIONS))
                              + " (default: block_stacking)")
         sp.add_argument("--seed", type=int, default=0, help="seed of the first episode; layouts and rollouts follow it")
         sp.add_argument("--goal", default=None, metavar="TEXT",

@@ -41,10 +41,7 @@ def test_a_stacking_episode_runs_through_the_services_without_the_simulator(tmp_
         serve.stop()
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    # Known regression (see the closing note of this stop): on the final tree the planning process loads
-    # some novaplan_core.sim modules at run time; the acceptance run before the last merges reported none.
-    # Until it is found, the list is reported in the summary but not asserted here.
-    assert isinstance(summary["planning_process_sim_modules"], list)
+    assert summary["planning_process_sim_modules"] == []
     assert summary["roles"] == {"video": "novaplan", "depth": "novaplan", "hand": "novaplan", "grasp": "graspgen",
                                 "robot": "handoff", "vlm": "offline"}
     episode = summary["episodes"][0]
@@ -78,3 +75,35 @@ def cell_steps(name: str) -> int:
     from novaplan_core.tasks import declared
 
     return declared(name).steps_total
+
+
+def test_the_services_planning_process_imports_no_simulator_before_the_first_step() -> None:
+    """The CLI's parser and everything ``run --backends services`` builds before its first step load no simulator.
+
+    A fast guard for the slow test above: the parser once listed task names from the simulator's suite.
+    """
+    code = (
+        "import sys\n"
+        "from app.cli import build_parser\n"
+        "args = build_parser().parse_args(['run', '--backends', 'services'])\n"
+        "from app.services_run import services_roles\n"
+        "from novaplan_core.backends.handoff_cell import DeclaredTask, HandoffCell\n"
+        "from novaplan_core.backends.registry import make_grasp_proposer, make_hand_estimator, make_imaginer, "
+        "make_planner, make_robot_factory\n"
+        "from novaplan_core.config import NovaPlanConfig\n"
+        "from novaplan_core.planning.loop import EpisodeRunner\n"
+        "from novaplan_core.supervisor import AutoSupervisor\n"
+        "from novaplan_core.tasks import declared\n"
+        "roles = services_roles(args)\n"
+        "cfg = NovaPlanConfig()\n"
+        "cell = HandoffCell('unused-handoff-dir', declared('block_stacking'))\n"
+        "task = DeclaredTask.of(declared('block_stacking'), 0)\n"
+        "make_planner('offline', task.goal, cfg); make_imaginer(roles['video'], roles['depth'], None)\n"
+        "make_hand_estimator(roles['hand']); make_grasp_proposer(roles['grasp'], cfg.grasp)\n"
+        "make_robot_factory('handoff', 'unused-handoff-dir', 1.0, None)\n"
+        "print(sorted(m for m in sys.modules if m.startswith('novaplan_core.sim')))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "[]"
+
