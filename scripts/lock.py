@@ -33,6 +33,7 @@ LOCK_SETS: dict[str, tuple[str, ...]] = {
     "rerun": ("rerun",),
     "models": ("models",),
     "dev-models": ("dev", "models"),
+    "ray": ("ray",),
 }
 """Lock set name -> the extras it installs. One file each under requirements/."""
 
