@@ -524,6 +524,9 @@ def run_console_benchmark(cfg: ConsoleBenchConfig | None = None, progress: Calla
 
     cfg = cfg or ConsoleBenchConfig()
     say = progress or (lambda _m: None)
+    from novaplan_core.bench.machine import machine_record
+
+    machine = machine_record()
     out: dict = {"config": asdict(cfg)}
     with _bench_server() as server:
         world = make_world(make_task("block_stacking", cfg.seed), cfg.seed)
@@ -540,6 +543,7 @@ def run_console_benchmark(cfg: ConsoleBenchConfig | None = None, progress: Calla
     say(f"click -> acknowledgement: {cfg.clicks} clicks in headless Chromium on the console, then a bare button")
     out["click"] = measure_clicks(cfg)
     result = {
+        "machine": machine,
         "update_ms": out["update"]["update_ms"],
         "execution_hz": out["execution"]["execution_hz"],
         "click_ack_ms": out["click"]["click_ack_ms"],

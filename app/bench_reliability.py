@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 import novaplan_core  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.errors import NovaPlanError
 
 ESTOP_TARGET_MS = 50.0
@@ -546,6 +547,7 @@ def run_reliability_benchmark(cfg: ReliabilityBenchConfig | None = None, *, runs
     say = progress or (lambda _m: None)
     runs = Path(runs_dir) if runs_dir is not None else Path(tempfile.mkdtemp(prefix="novaplan_reliability_"))
     runs.mkdir(parents=True, exist_ok=True)
+    machine = machine_record()
     t0 = time.perf_counter()
     say(f"trajectories: {cfg.trajectories} corruptions through the safety check")
     traj = measure_trajectories(cfg.trajectories, cfg.seed)
@@ -557,6 +559,7 @@ def run_reliability_benchmark(cfg: ReliabilityBenchConfig | None = None, *, runs
     say(f"E-STOP: {cfg.estop_trials} presses through the API during a paced motion")
     estop = measure_estop(cfg.estop_trials, cfg.seed, progress=say)
     return {
+        "machine": machine,
         "trajectories_refused": traj["trajectories_refused"], "trajectories_corrupted": traj["trajectories_corrupted"],
         "api_requests": api["api_requests"], "api_5xx": api["api_5xx"],
         "kills": kills["kills"], "runs_readable": kills["runs_readable"], "resumed_to_end": kills["resumed_to_end"],

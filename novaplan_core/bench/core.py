@@ -12,6 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.bench.timing import median_seconds
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.geometry.kabsch import kabsch
@@ -63,6 +64,7 @@ def _sklearn_ransac(x: np.ndarray, y: np.ndarray, iterations: int, threshold: fl
 def run_core_benchmark(repeats: int = 5, seed: int = 0, progress: Callable[[str], None] | None = None) -> dict:
     """Time each grounding stage and its reference; returns the JSON-ready result."""
     say = progress or (lambda _m: None)
+    machine = machine_record()
     cfg = NovaPlanConfig()
     world = SimWorld(seed)
     video = SimVideoModel(world, FlawRates.none())
@@ -75,7 +77,7 @@ def run_core_benchmark(repeats: int = 5, seed: int = 0, progress: Callable[[str]
     say("rendering one 41-frame rollout")
     r = video.generate(world.copy_data(), proposal, seed=seed)
     K = obs.intrinsics
-    out: dict = {"repeats": repeats, "seed": seed, "image": [K.width, K.height], "frames": len(r.frames)}
+    out: dict = {"machine": machine, "repeats": repeats, "seed": seed, "image": [K.width, K.height], "frames": len(r.frames)}
     medians: dict[str, float] = {}
     refs: dict[str, float] = {}
 

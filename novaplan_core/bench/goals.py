@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, GoalError
 
@@ -69,6 +70,7 @@ def run_goals_benchmark(path: Path, trials: int, seed: int, *, runs_dir: Path = 
 
     if trials < 1:
         raise ConfigError(f"--trials={trials} must be >= 1")
+    machine = machine_record()
     lines = read_goal_file(path, set(TASKS))[:limit]
     cfg = cfg or NovaPlanConfig()
     say = progress or (lambda msg: None)
@@ -108,7 +110,7 @@ def run_goals_benchmark(path: Path, trials: int, seed: int, *, runs_dir: Path = 
                         "steps": [f"{r['steps_completed']}/{r['steps_total']}" for r in results],
                         "refused": error})
     overall = sum(rates) / len(rates)
-    return {"file": str(path), "seed": seed, "trials": trials, "goals": entries, "success_rate": overall}
+    return {"machine": machine, "file": str(path), "seed": seed, "trials": trials, "goals": entries, "success_rate": overall}
 
 
 __all__ = ["DEFAULT_SCENE", "GoalLine", "read_goal_file", "run_goals_benchmark"]

@@ -19,6 +19,7 @@ from typing import TypeVar
 
 import numpy as np
 
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.bench.timing import median_seconds
 from novaplan_core.config import LearnedModelsConfig
 from novaplan_core.models.runtime import ModelCache, require_torch
@@ -93,6 +94,7 @@ def run_models_benchmark(repeats: int = 5, seed: int = 0, models: LearnedModelsC
                          progress: Callable[[str], None] | None = None) -> dict:
     """Time the in-process models (tiny checkpoints, and real ones when given); returns the JSON-ready result."""
     say = progress or (lambda _m: None)
+    machine = machine_record()
     torch, transformers = require_torch("bench models")
     cfg = models or LearnedModelsConfig()
     if cfg.torch_threads is not None:
@@ -103,7 +105,7 @@ def run_models_benchmark(repeats: int = 5, seed: int = 0, models: LearnedModelsC
     from novaplan_core.models.runtime import resolve_device, resolve_dtype
 
     device = resolve_device(cfg.device)
-    out: dict = {"repeats": repeats, "seed": seed, "image": [int(frames.shape[2]), int(frames.shape[1])],
+    out: dict = {"machine": machine, "repeats": repeats, "seed": seed, "image": [int(frames.shape[2]), int(frames.shape[1])],
                  "frames": len(frames), "torch": torch.__version__, "transformers": transformers.__version__,
                  "device": device, "dtype": str(resolve_dtype(cfg.dtype, device)).removeprefix("torch."),
                  "torch_threads": torch.get_num_threads(),

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.bench.timing import median_seconds
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, NovaPlanError
@@ -151,7 +152,7 @@ def run_world_benchmark(
     world = SimWorld(seed)
     world.reset(seed, BlockStacking(seed).layout())
     state = world.copy_data()
-    out: dict = {"repeats": repeats, "groups": groups, "seed": seed, "frames": 41, "rollouts_per_group": GROUP}
+    out: dict = {"machine": machine_record(), "repeats": repeats, "groups": groups, "seed": seed, "frames": 41, "rollouts_per_group": GROUP}
     for w, h in ((320, 240), (640, 480)):
         video = SimVideoModel(world, rates, resolution=(w, h))
         say(f"generating 8 x 41 frames at {w}x{h}")
