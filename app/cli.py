@@ -265,13 +265,65 @@ def cmd_console(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_compare(args: argparse.Namespace) -> int:
+    """``novaplan bench compare OLD NEW``: exit 1 when a timing got more than --threshold slower."""
+    from novaplan_core.bench.compare import load_bench_json, report
+
+    if len(args.files) != 2:
+        raise NovaPlanError(f"bench compare needs two files, OLD.json NEW.json; got {len(args.files)}: {args.files}")
+    old, new = (load_bench_json(Path(f)) for f in args.files)
+    lines, warnings, flagged = report(old, new, args.threshold, names=(args.files[0], args.files[1]))
+    for w in warnings:
+        print(f"novaplan: warning: {w}", file=sys.stderr)
+    print("\n".join(lines))
+    return 1 if flagged else 0
+
+
+def _bench_tables(args: argparse.Namespace) -> int:
+    """``novaplan bench tables [--check]``: the README's marked timing sections from docs/bench/*.json."""
+    from novaplan_core.bench.tables import rewrite_readme
+
+    readme, bench_dir = Path(args.readme), Path(args.bench_dir)
+    changed = rewrite_readme(readme, bench_dir, check=args.check)
+    if args.check:
+        print(f"{readme}: sections differing from {bench_dir}: {', '.join(changed)}" if changed
+              else f"{readme}: every marked section matches {bench_dir}")
+        return 1 if changed else 0
+    print(f"{readme}: rewrote {', '.join(changed)}" if changed else f"{readme}: already up to date")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.suite == "core":
+    if args.suite == "compare":
+        return _bench_compare(args)
+    if args.suite == "tables":
+        return _bench_tables(args)
+    if args.files:
+        raise NovaPlanError(f"bench {args.suite} takes no file arguments (got {args.files}); only compare does")
+    if args.suite == "core" and (args.sweep or args.sweep_quick):
+        from novaplan_core.bench.sweep import run_sweep_benchmark
+
+        if args.sweep_quick:  # one pass per point: a few minutes on 2 cores
+            repeats = 1
+        elif args.repeats < 5:
+            raise NovaPlanError(f"--repeats={args.repeats}: medians need at least 5 repetitions (or --sweep-quick)")
+        else:
+            repeats = args.repeats
+        figure = Path(args.figure) if args.figure else Path(args.runs_dir) / "bench_core_sweep.png"
+        result = run_sweep_benchmark(repeats=repeats, seed=args.seed, figure=figure, progress=_progress)
+    elif args.suite == "core":
         from novaplan_core.bench.core import run_core_benchmark
 
         if args.repeats < 5:
             raise NovaPlanError(f"--repeats={args.repeats}: medians need at least 5 repetitions")
         result = run_core_benchmark(repeats=args.repeats, seed=args.seed, progress=_progress)
+    elif args.suite == "step":
+        from novaplan_core.bench.step import run_step_benchmark
+
+        if args.repeats < 1:
+            raise NovaPlanError(f"--repeats={args.repeats} must be >= 1 (medians want >= 5, the default)")
+        result = run_step_benchmark(repeats=args.repeats, seed=args.seed, rollouts=args.rollouts or 4,
+                                    progress=_progress)
     elif args.suite == "tasks":
         from novaplan_core.bench.tasks import run_tasks_benchmark
 
@@ -450,8 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "(rerun+http://127.0.0.1:9876/proxy) or a path ending in .rrd (needs the [rerun] extra)")
     con.set_defaults(func=cmd_console)
     bench = sub.add_parser("bench", help="benchmarks: medians and ratios against references measured in the same run")
-    bench.add_argument("suite", choices=["core", "world", "tasks", "goals", "console", "reliability", "models"],
-                       help="core: the grounding stages on one rendered rollout; world: simulated video "
+    bench.add_argument("suite", choices=["core", "world", "tasks", "goals", "console", "reliability", "models",
+                                         "step", "compare", "tables"],
+                       help="core: the grounding stages on one rendered rollout (--sweep: against frames, "
+                            "resolution and rollouts per step, with a PNG); step: one greedy block-stacking step "
+                            "per stage against its render floor; compare OLD.json NEW.json: every timing in both, "
+                            "exit 1 when one is more than --threshold slower; tables: the README's timing tables "
+                            "from docs/bench/*.json (--check: exit 1 when they differ); world: simulated video "
                             "generation speed and the scorer's precision at 1; tasks: the simulated task "
                             "suite run autonomously (success per task and per step, recoveries, time per step) "
                             "with a PNG of per-step success; goals: the goal texts of --file run on seeded suite "
@@ -462,6 +519,18 @@ def build_parser() -> argparse.ArgumentParser:
                             "fuzz 5xx, SIGKILLs of an episode then export-rrd / Replay / resume, E-STOP -> hold; models: per-frame "
                             "latency of the in-process models (SAM3 image and video, metric depth) on tiny random "
                             "checkpoints, and on --segmenter-weights / --depth-weights when given")
+    bench.add_argument("files", nargs="*", metavar="FILE", help="compare: OLD.json NEW.json")
+    bench.add_argument("--threshold", type=float, default=0.2,
+                       help="compare: flag timings more than this fraction slower (default 0.2: 20 %%)")
+    bench.add_argument("--sweep", action="store_true",
+                       help="core: time grounding against frames (41, 81, 121), resolution (320x240, 640x480, "
+                            "1280x720) and rollouts per step (4, 8, 16), one at a time; PNG at --figure")
+    bench.add_argument("--sweep-quick", action="store_true", help="core: --sweep with one pass per point")
+    bench.add_argument("--rollouts", type=int, default=None, help="step: rollouts per proposal (default 4)")
+    bench.add_argument("--check", action="store_true", help="tables: only report sections that differ (exit 1)")
+    bench.add_argument("--readme", default="README.md", help="tables: the README to rewrite (default README.md)")
+    bench.add_argument("--bench-dir", default="docs/bench", help="tables: where the benchmark JSONs are")
+
     bench.add_argument("--kills", type=int, default=10,
                        help="reliability: SIGKILLs of the episode at random moments (default 10)")
     bench.add_argument("--repeats", type=int, default=5, help="repetitions per measurement (>= 5; default 5)")
