@@ -329,7 +329,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
         result = run_tasks_benchmark(args.trials, args.seed, tasks=tasks, runs_dir=Path(args.runs_dir),
-                                     figure=Path(args.figure) if args.figure else None, progress=_progress)
+                                     figure=Path(args.figure) if args.figure else None, progress=_progress,
+                                     engine=args.engine, workers=args.workers, address=args.address)
     elif args.suite == "goals":
         from novaplan_core.bench.goals import run_goals_benchmark
 
@@ -549,6 +550,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--runs-dir", default="runs", help="tasks: where episodes and the figure go (default: runs)")
     bench.add_argument("--figure", default=None,
                        help="tasks: PNG path of the per-step success figure (default: in --runs-dir)")
+    bench.add_argument("--engine", choices=["local", "ray"], default="local",
+                       help="tasks: run the episodes here one after another (local, default) or as Ray tasks "
+                            "(ray: a local Ray instance, or the cluster at --address; needs the [ray] extra), "
+                            "the same results per seed either way")
+    bench.add_argument("--workers", type=int, default=None,
+                       help="tasks, --engine ray: episodes run at once (the local instance's CPUs; default 1, "
+                            "or the cluster's CPU count with --address)")
+    bench.add_argument("--address", default=None, metavar="ADDR",
+                       help="tasks, --engine ray: an existing Ray cluster (e.g. ray://head:10001 or auto) instead "
+                            "of a local instance; its nodes need this package installed")
     bench.add_argument("--json", action="store_true", help="print one JSON object as the last stdout line")
     bench.set_defaults(func=cmd_bench)
     rrd = sub.add_parser("export-rrd", help="write a run directory's episode to a rerun recording (.rrd)")

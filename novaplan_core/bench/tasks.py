@@ -12,9 +12,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
+from novaplan_core.bench.engines import ENGINES, EpisodeOutcome, EpisodeSpec, engine_json, run_on_ray
+from novaplan_core.bench.machine import machine_record
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
 
@@ -76,12 +79,18 @@ def draw_step_success(tasks: dict[str, dict], path: Path, title: str) -> Path:
 def run_tasks_benchmark(
     trials: int, seed: int, *, tasks: Sequence[str] | None = None, runs_dir: Path = Path("runs"),
     figure: Path | None = None, cfg: NovaPlanConfig | None = None,
-    progress: Callable[[str], None] | None = None,
+    progress: Callable[[str], None] | None = None, engine: str = "local", workers: int | None = None,
+    address: str | None = None, stream: IO[str] | None = None,
 ) -> dict:
-    """Run every task (or ``tasks``) ``trials`` times; returns the benchmark JSON object."""
-    from novaplan_core.planning.loop import EpisodeRunner
-    from novaplan_core.sim.tasks import TASKS, make_task, world_for
-    from novaplan_core.supervisor import AutoSupervisor
+    """Run every task (or ``tasks``) ``trials`` times; returns the benchmark JSON object.
+
+    ``engine`` ``local`` runs the episodes here one after another; ``ray`` runs them as Ray tasks
+    (``bench.engines``: ``workers`` CPUs of a local instance, or the cluster at ``address``) with a
+    progress bar on ``stream`` (stderr). Per seed the results are the same either way. Besides the
+    per-task summary the JSON lists every episode (``episodes``, in the suite's order) and the
+    engine with the episodes a failed worker made it retry or lose (``engine``).
+    """
+    from novaplan_core.sim.tasks import TASKS, make_task
 
     if trials < 1:
         raise ConfigError(f"--trials={trials} must be >= 1")
@@ -89,30 +98,54 @@ def run_tasks_benchmark(
     unknown = [n for n in names if n not in TASKS]
     if unknown:
         raise ConfigError(f"unknown tasks {unknown}; known tasks: {sorted(TASKS)}")
+    if engine not in ENGINES:
+        raise ConfigError(f"--engine={engine!r}; known engines: {list(ENGINES)}")
+    if engine == "local" and (workers is not None or address is not None):
+        raise ConfigError(f"--workers={workers} / --address={address!r} apply to --engine ray only")
     cfg = cfg or NovaPlanConfig()
-    say = progress or (lambda msg: None)
+    specs = [EpisodeSpec(name, seed + k, k) for name in names for k in range(trials)]
+    if engine == "local":
+        outcomes = _run_local(specs, trials, cfg, runs_dir / "bench_tasks", progress or (lambda msg: None))
+        engine_info = engine_json("local", 1, None, outcomes)
+    else:
+        outcomes, engine_info = run_on_ray(specs, cfg, runs_dir / "bench_tasks", workers=workers, address=address,
+                                           stream=stream)
     out: dict[str, dict] = {}
     for name in names:
-        results = []
-        steps_total = 0
-        world = None
-        for k in range(trials):
-            task = make_task(name, seed + k)
-            steps_total = max(steps_total, task.steps_total)
-            world = world_for(task, seed + k, world)
-            say(f"{name}: trial {k + 1}/{trials} (seed {seed + k})")
-
-            def step_progress(msg: str, name: str = name) -> None:
-                say(f"  {name}: {msg}")
-
-            runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=runs_dir / "bench_tasks",
-                                   seed=seed + k, progress=step_progress)
-            res = runner.run()
-            results.append(res.to_json())
-            say(f"{name}: trial {k + 1}: {'success' if res.success else 'failure'}, "
-                f"{res.steps_completed}/{res.steps_total} steps"
-                + (f" ({res.error})" if res.error else ""))
-        out[name] = summarise(results, steps_total)
+        results = [o.result for o in outcomes if o.spec.task == name and o.result is not None]
+        if results:  # a task whose every episode was lost to failed workers is in engine["lost"] only
+            out[name] = summarise(results, max(make_task(name, seed + k).steps_total for k in range(trials)))
+    episodes = [{"task": o.spec.task, "seed": o.spec.seed, "attempts": o.attempts, **(o.result or {"lost": True})}
+                for o in outcomes]
     fig_path = figure or runs_dir / f"bench_tasks_seed{seed}_trials{trials}.png"
     draw_step_success(out, fig_path, f"NovaPlan simulated suite: per-step success ({trials} trials, seed {seed})")
-    return {"seed": seed, "trials": trials, "tasks": out, "figure": str(fig_path)}
+    return {"seed": seed, "trials": trials, "tasks": out, "figure": str(fig_path), "engine": engine_info,
+            "episodes": episodes, "machine": machine_record()}
+
+
+def _run_local(specs: Sequence[EpisodeSpec], trials: int, cfg: NovaPlanConfig, runs_root: Path,
+               say: Callable[[str], None]) -> list[EpisodeOutcome]:
+    """The ``local`` engine: every episode in this process, in order, one world reused while its scene fits."""
+    from novaplan_core.planning.loop import EpisodeRunner
+    from novaplan_core.sim.tasks import make_task, world_for
+    from novaplan_core.supervisor import AutoSupervisor
+
+    outcomes = []
+    world = None
+    for spec in specs:
+        name, k = spec.task, spec.trial
+        task = make_task(name, spec.seed)
+        world = world_for(task, spec.seed, world if k > 0 else None)  # each task starts on a new world
+        say(f"{name}: trial {k + 1}/{trials} (seed {spec.seed})")
+
+        def step_progress(msg: str, name: str = name) -> None:
+            say(f"  {name}: {msg}")
+
+        runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=runs_root, seed=spec.seed,
+                               progress=step_progress)
+        res = runner.run()
+        outcomes.append(EpisodeOutcome(spec, res.to_json(), attempts=1))
+        say(f"{name}: trial {k + 1}: {'success' if res.success else 'failure'}, "
+            f"{res.steps_completed}/{res.steps_total} steps"
+            + (f" ({res.error})" if res.error else ""))
+    return outcomes
