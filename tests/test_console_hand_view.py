@@ -34,6 +34,10 @@ def test_three_layers_in_the_world_frame_follow_the_slider_and_clear(server) -> 
     t = frames[len(frames) // 2]
     view.slider.value = t  # type: ignore[misc]  # viser's setter
     assert view.frame == t and "step 2" in view.legend.content
+    offset_cm = 100 * np.linalg.norm(hand.delta_t_start + hand.drift_weight(t) * hand.d_err)
+    assert (f"scale factor {hand.s_start:.2f}" in view.calibration.content
+            and f"offset {offset_cm:.1f} cm at frame {t}" in view.calibration.content), view.calibration.content
+    assert abs(hand.s_start - 1 / 1.3) < 0.1, hand.s_start  # the estimate was made 1.3x too large
     for layer in ("raw", "scaled", "calibrated"):
         drawn = np.asarray(view._handles[layer].vertices, np.float64)
         v_cam = scaled_vertices(hand, track, t, layer)

@@ -9,8 +9,9 @@ the world frame (the live observation's ``T_world_cam``), each one mesh:
 - green, *scaled*: ``s_start`` times the estimate (the scale fixed at the grasp);
 - cyan, *calibrated*: scaled plus the start offset and the drift ramp, where the robot goes.
 
-A *Hand flow* folder (shown on a hand-flow step) holds the legend and a *Hand frame* slider;
-the layers are cleared at the next step.
+A *Hand flow* folder (shown on a hand-flow step) holds the legend, a line with the calibration
+(scale factor, offset in centimetres) and a *Hand frame* slider; the layers are cleared at the
+next step.
 """
 
 from __future__ import annotations
@@ -33,6 +34,22 @@ LEGEND = ("**Hand flow, step {step}** at rollout frame {frame}: <span style='col
 """The folder's legend (markdown; viser renders the inline colour spans)."""
 
 
+def calibration_markdown(hand: Any, frame: int) -> str:
+    """The calibration drawn at rollout frame ``frame``: the scale factor and the offset, centimetres.
+
+    The calibrated layer is ``s_start`` times the estimate plus ``delta_t_start + alpha(t) * d_err``
+    (``HandFlowResult``); the line gives that offset's length at ``frame`` and its two parts.
+    """
+    scale = float(getattr(hand, "s_start", float("nan")))
+    start = np.asarray(getattr(hand, "delta_t_start", np.full(3, np.nan)), np.float64).reshape(3)
+    drift = np.asarray(getattr(hand, "d_err", np.full(3, np.nan)), np.float64).reshape(3)
+    alpha = float(hand.drift_weight(frame)) if hasattr(hand, "drift_weight") else float("nan")
+    offset = start + (alpha if np.isfinite(alpha) else 0.0) * drift
+    return (f"Calibration: scale factor {scale:.2f} (raw → scaled); offset {100 * np.linalg.norm(offset):.1f} cm "
+            f"at frame {frame} (scaled → calibrated: start offset {100 * np.linalg.norm(start):.1f} cm "
+            f"+ {alpha:.2f} × drift {100 * np.linalg.norm(drift):.1f} cm)")
+
+
 class HandView:
     """The three hand layers of the step's hand flow, drawn at one rollout frame."""
 
@@ -40,6 +57,7 @@ class HandView:
         self._server = server
         with server.gui.add_folder("Hand flow", order=order, visible=False) as folder:
             self.legend = server.gui.add_markdown("")
+            self.calibration = server.gui.add_markdown("")
             self.slider = server.gui.add_slider("Hand frame", min=0, max=1, step=1, initial_value=0,
                                                 hint="Rollout frame whose hand layers are drawn in 3D (display only).")
         self.folder = folder
@@ -104,6 +122,7 @@ class HandView:
         scale = float(getattr(self._hand, "s_start", float("nan")))
         self.legend.content = LEGEND.format(step=self._step if self._step is not None else "?", frame=frame,
                                             scale=scale)
+        self.calibration.content = calibration_markdown(self._hand, frame)
 
     def clear(self) -> None:
         """Remove the hand layers (a new step)."""

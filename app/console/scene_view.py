@@ -189,8 +189,8 @@ class SceneView:
     def mark_cloud_stale(self, step: int) -> None:
         """The arm moved since the cloud's observation: grey the cloud out and label it with its step.
 
-        The loop publishes no point cloud after a motion (the next step's observation brings
-        the fresh one), so the pre-motion points are kept, visibly from before, not as current.
+        Between the motion's end and the verification (whose post-motion observation replaces
+        the cloud, ``show_observation``) the pre-motion points stay, visibly from before.
         """
         if self._cloud is None or self._cloud_colors is None or self.cloud_stale:
             return

@@ -460,8 +460,9 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                 self.log.write_image(step, "after.png", after.rgb)
                 target = StepTarget(frame=chosen.frames[-1], analysis=analysis)
                 verdict: Verdict = self.planner.verify(obs, after, target, proposal)
+                # ``after`` (the post-motion observation) lets a viewer refresh its 3D cloud.
                 self._emit("verification", step, None, start=obs.rgb, current=after.rgb, target=target.frame,
-                           success=verdict.success, reason=verdict.reason)
+                           success=verdict.success, reason=verdict.reason, after=after)
                 verdict = decisions.verified(verdict, self._decide(
                     decisions.verification_request(step, verdict, proposal.action)))
                 if verdict.success:
