@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -138,6 +139,19 @@ def test_without_ray_the_engine_fails_with_one_line_naming_the_extra(tmp_path, m
     with pytest.raises(ConfigError, match="known engines"):
         run_tasks_benchmark(1, 0, tasks=["open_drawer"], runs_dir=tmp_path, engine="dask")
     assert list(tmp_path.iterdir()) == []  # nothing ran
+
+
+def test_the_local_instance_is_started_loopback_only_and_the_switch_restored(monkeypatch):
+    from novaplan_core.bench.engines import RAY_CLUSTER_ENV, loopback_only
+
+    monkeypatch.setenv(RAY_CLUSTER_ENV, "1")
+    with loopback_only():
+        assert os.environ[RAY_CLUSTER_ENV] == "0"  # Ray keeps 127.0.0.1 as the node address
+    assert os.environ[RAY_CLUSTER_ENV] == "1"
+    monkeypatch.delenv(RAY_CLUSTER_ENV)
+    with loopback_only():
+        pass
+    assert RAY_CLUSTER_ENV not in os.environ
 
 
 def test_bench_help_lists_the_engine_flags():

@@ -1,9 +1,9 @@
 """Where ``novaplan bench tasks`` runs its episodes: here, one after another, or as Ray tasks.
 
 ``local`` (the default) is the suite runner's own loop in ``bench.tasks``. ``ray`` runs every
-episode as one Ray task (one CPU each) on a local Ray instance started with ``num_cpus=workers``
-and bound to 127.0.0.1, or on an existing cluster when an address is given; the ``ray`` extra
-(``pip install 'novaplan-console[ray]'``) provides it.
+episode as one Ray task (one CPU each) on a local Ray instance started with ``num_cpus=workers``,
+no dashboard, its servers bound to 127.0.0.1 (``loopback_only``), or on an existing cluster when
+an address is given; the ``ray`` extra (``pip install 'novaplan-console[ray]'``) provides it.
 
 A worker runs its episode into a temporary directory and returns plain data only: the episode's
 ``EpisodeResult.to_json()`` and its run directory as ``{relative path: bytes}``, so a worker on
@@ -24,11 +24,13 @@ a result, not a failure.
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import IO, Any, Protocol
@@ -270,8 +272,41 @@ class RayPool:
             return ref, exc
 
 
+RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+"""Ray's switch for its multi-node addressing (read when ray is imported; on by default on Linux)."""
+
+
+@contextmanager
+def loopback_only() -> Iterator[None]:
+    """A local Ray instance whose servers bind 127.0.0.1 only, while the block runs.
+
+    With multi-node addressing on, Ray replaces a ``_node_ip_address`` of 127.0.0.1 by the machine's
+    routable address and its GCS, raylet and workers listen there; off, they listen on loopback.
+    The switch is an environment variable read at import (so the processes Ray starts see it too)
+    and a module constant, set both ways here and restored after.
+    """
+    before = os.environ.get(RAY_CLUSTER_ENV)
+    os.environ[RAY_CLUSTER_ENV] = "0"
+    constants = sys.modules.get("ray._private.ray_constants")  # ray imported before: its copy of the switch
+    old = getattr(constants, "ENABLE_RAY_CLUSTER", None)
+    if constants is not None:
+        constants.ENABLE_RAY_CLUSTER = False  # type: ignore[attr-defined]
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(RAY_CLUSTER_ENV, None)
+        else:
+            os.environ[RAY_CLUSTER_ENV] = before
+        if constants is not None:
+            constants.ENABLE_RAY_CLUSTER = old  # type: ignore[attr-defined]
+
+
 def start_ray(workers: int | None, address: str | None) -> tuple[Any, int]:
-    """``ray.init`` a local instance of ``workers`` CPUs on 127.0.0.1, or connect to ``address``; (ray, workers)."""
+    """``ray.init`` a local instance of ``workers`` CPUs on 127.0.0.1, or connect to ``address``; (ray, workers).
+
+    Call a local instance inside ``loopback_only()``.
+    """
     ray = import_ray()
     if address:
         ray.init(address=address, log_to_driver=False)
@@ -295,13 +330,15 @@ def run_on_ray(specs: Sequence[EpisodeSpec], cfg: NovaPlanConfig, runs_root: Pat
     """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"--workers={workers!r} must be an int >= 1")
-    ray, n = start_ray(workers, address)
-    try:
-        bar = ProgressBar(len(specs), stream)
-        outcomes = schedule(specs, RayPool(ray, cfg), max_in_flight=n,
-                            on_done=lambda spec, payload: gather_run_dir(payload, runs_root), on_update=bar.update)
-    finally:
-        ray.shutdown()
+    with nullcontext() if address else loopback_only():
+        ray, n = start_ray(workers, address)
+        try:
+            bar = ProgressBar(len(specs), stream)
+            outcomes = schedule(specs, RayPool(ray, cfg), max_in_flight=n,
+                                on_done=lambda spec, payload: gather_run_dir(payload, runs_root),
+                                on_update=bar.update)
+        finally:
+            ray.shutdown()
     return outcomes, engine_json("ray", n, address, outcomes)
 
 
