@@ -48,6 +48,64 @@ def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return R, t
 
 
+_PLANAR_MIN_SINE = 1e-3
+"""A triplet whose sides meet at a sine below this (nearly collinear) is fitted by the SVD instead."""
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (B, 3) arrays (np.cross without its axis handling)."""
+    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
+
+
+def _plane_frame(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Orthonormal in-plane axes e1, e2 and normal n (each (B, 3)) of 3-point sets x (B, 3, 3),
+    and (B,) bool: nearly collinear (see ``_PLANAR_MIN_SINE``)."""
+    u, v = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
+    nu, nv = np.sqrt((u * u).sum(axis=1)), np.sqrt((v * v).sum(axis=1))
+    n = _cross(u, v)
+    nn = np.sqrt((n * n).sum(axis=1))
+    flat = ~(nn > _PLANAR_MIN_SINE * nu * nv)
+    e1 = u / np.where(nu > 0, nu, 1.0)[:, None]
+    n = n / np.where(nn > 0, nn, 1.0)[:, None]
+    return e1, _cross(n, e1), n, flat
+
+
+def _triplet_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch over a batch of 3-point sets, in closed form: P, Q (B, 3, 3) -> R (B, 3, 3), t (B, 3).
+
+    Three centred points span a plane, so the cross-covariance H has rank 2 and the SVD solution
+    maps P's plane normal onto Q's (up to a sign) and rotates in the plane by the 2D Procrustes
+    angle. Here both planes get orthonormal bases E = [e1, e2, n_P], F = [f1, f2, n_Q] and
+    R = F M E^T, with M the in-plane rotation (n_P -> n_Q) or reflection (n_P -> -n_Q, so R
+    stays proper) that attains the larger score, atan2 of the 2D cross-covariance: the same R as
+    ``_batched_kabsch`` without a LAPACK call per set. Nearly collinear sets, where the plane
+    is ill defined, go to ``_batched_kabsch``.
+    """
+    cp, cq = P.mean(axis=1), Q.mean(axis=1)
+    a, b = P - cp[:, None], Q - cq[:, None]
+    e1, e2, n_p, flat_p = _plane_frame(P)
+    f1, f2, n_q, flat_q = _plane_frame(Q)
+    ax, ay = (a * e1[:, None]).sum(axis=2), (a * e2[:, None]).sum(axis=2)  # (B, 3) in-plane coordinates
+    bx, by = (b * f1[:, None]).sum(axis=2), (b * f2[:, None]).sum(axis=2)
+    xx, yy, xy, yx = (ax * bx).sum(axis=1), (ay * by).sum(axis=1), (ax * by).sum(axis=1), (ay * bx).sum(axis=1)
+    c_rot, s_rot, c_ref, s_ref = xx + yy, xy - yx, xx - yy, xy + yx
+    reflect = np.hypot(c_ref, s_ref) > np.hypot(c_rot, s_rot)
+    theta = np.where(reflect, np.arctan2(s_ref, c_ref), np.arctan2(s_rot, c_rot))
+    c, s = np.cos(theta), np.sin(theta)
+    sign = np.where(reflect, -1.0, 1.0)
+    # R = F M E^T with M = [[c, -s sign, 0], [s, c sign, 0], [0, 0, sign]]
+    g1 = c[:, None] * f1 + s[:, None] * f2  # F M's columns
+    g2 = sign[:, None] * (c[:, None] * f2 - s[:, None] * f1)
+    g3 = sign[:, None] * n_q
+    R = g1[:, :, None] * e1[:, None, :] + g2[:, :, None] * e2[:, None, :] + g3[:, :, None] * n_p[:, None, :]
+    flat = np.flatnonzero(flat_p | flat_q)
+    if len(flat):
+        R[flat] = _batched_kabsch(P[flat], Q[flat])[0]
+    t = cq - np.matmul(R, cp[:, :, None])[:, :, 0]
+    return R, t
+
+
 @dataclass(frozen=True)
 class RigidFit:
     """Result of a robust rigid fit Q ~= R P + t."""
@@ -84,7 +142,7 @@ def ransac_kabsch(
     rng = rng or np.random.default_rng(0)
     idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(min(iterations, 64))]) if n < 6 else \
         rng.integers(0, n, size=(iterations, 3))
-    R, t = _batched_kabsch(P[idx], Q[idx])
+    R, t = _triplet_kabsch(P[idx], Q[idx])
     # Score every hypothesis on one random subset (all hypotheses at once), then
     # re-select the winner's inliers on all points.
     sub = rng.choice(n, size=min(n, _SCORE_POINTS), replace=False)

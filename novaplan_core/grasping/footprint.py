@@ -168,10 +168,24 @@ class Footprint:
             SlabContacts; a contact's quality uses the mean normal of the near-horizontal
             footprint points within ``SIDE_BAND_M`` of its extreme (at least 3 of them).
         """
+        return self.slab_contacts_and_extent(d, lat_seed, half_width_m, None, cos_mu, unseen_quality)[0]
+
+    def slab_contacts_and_extent(
+        self, d: np.ndarray, lat_seed: np.ndarray, half_width_m: float, extent_half_width_m: float | None,
+        cos_mu: float, unseen_quality: float,
+    ) -> tuple[SlabContacts, SlabContacts | None]:
+        """``slab_contacts`` and, on the same axes, the footprint's extremes in a second (wider) slab.
+
+        The projections of the footprint onto the axes are computed once for both slabs; the second
+        slab's ``quality`` is all ones (not evaluated). ``extent_half_width_m`` None: no second slab.
+        """
         C = len(d)
         lo, hi = np.full(C, np.inf), np.full(C, -np.inf)
         count = np.zeros(C, dtype=np.int64)
         quality = np.ones(C)
+        wide = extent_half_width_m is not None
+        lo2, hi2 = np.full(C, np.inf), np.full(C, -np.inf)
+        count2 = np.zeros(C, dtype=np.int64)
         xy_t = self.xy.T.copy()
         side = (np.abs(self.normals[:, 2]) < 0.5).astype(float)
         n_xy = self.normals[:, :2] * side[:, None]
@@ -181,10 +195,18 @@ class Footprint:
             sl = slice(s, s + chunk)
             dc = d[sl]
             along = dc @ xy_t
-            slab = np.abs(np.c_[-dc[:, 1], dc[:, 0]] @ xy_t - lat_seed[sl, None]) <= half_width_m
+            lateral = np.c_[-dc[:, 1], dc[:, 0]] @ xy_t
+            lateral -= lat_seed[sl, None]
+            np.abs(lateral, out=lateral)
+            slab = lateral <= half_width_m
             lo[sl] = np.where(slab, along, np.inf).min(axis=1)
             hi[sl] = np.where(slab, along, -np.inf).max(axis=1)
             count[sl] = slab.sum(axis=1)
+            if wide:
+                slab2 = lateral <= extent_half_width_m
+                lo2[sl] = np.where(slab2, along, np.inf).min(axis=1)
+                hi2[sl] = np.where(slab2, along, -np.inf).max(axis=1)
+                count2[sl] = slab2.sum(axis=1)
             q = quality[sl]
             # Normals are oriented away from the cloud's centroid, which on a non-convex footprint (a
             # bar with posts behind it) flips some faces; a contact's face counts by its slant to the
@@ -193,7 +215,9 @@ class Footprint:
             for edge in (lo[sl], hi[sl]):
                 face = (slab & (np.abs(along - edge[:, None]) <= SIDE_BAND_M)).astype(float)
                 k = face @ side
-                cos_a = np.sum(face * proj, axis=1) / np.maximum(face @ n_norm, 1e-12)
+                cos_a = np.einsum("cf,cf->c", face, proj) / np.maximum(face @ n_norm, 1e-12)
                 q = np.minimum(q, np.where(k >= 3, cone_quality(cos_a, cos_mu), unseen_quality))
             quality[sl] = q
-        return SlabContacts(lo=lo, hi=hi, count=count, quality=quality)
+        contacts = SlabContacts(lo=lo, hi=hi, count=count, quality=quality)
+        extent = SlabContacts(lo=lo2, hi=hi2, count=count2, quality=np.ones(C)) if wide else None
+        return contacts, extent

@@ -289,7 +289,8 @@ class AntipodalGraspProposer:
         x, z, q_flush, seed_xy, z_tcp = x[pre], z[pre], q_flush[pre], seed_xy[pre], z_tcp[pre]
         lat_dir = np.c_[-x[:, 1], x[:, 0]]
         lat_seed = np.sum(seed_xy * lat_dir, axis=1)
-        c = fp.slab_contacts(x[:, :2], lat_seed, PAD_HALF[1], cos_mu, self.unseen_contact_quality)
+        c, near = fp.slab_contacts_and_extent(x[:, :2], lat_seed, PAD_HALF[1], LOCAL_SLAB_FACTOR * PAD_HALF[1],
+                                              cos_mu, self.unseen_contact_quality)
         seen = c.count >= 5
         # A slab that clips a corner (or passes off-centre over a round footprint) touches
         # faces slanted to the axis: its chord falls short of the full width, by cos(slant).
@@ -297,7 +298,8 @@ class AntipodalGraspProposer:
         # non-convex footprint (a bar handle with its posts) a slab over the bar alone is short
         # of the overall width without touching any slanted face.
         chord = np.where(seen, c.hi - c.lo, 0.0)
-        near = fp.slab_contacts(x[:, :2], lat_seed, LOCAL_SLAB_FACTOR * PAD_HALF[1], cos_mu, 1.0)
+        if near is None:  # pragma: no cover - asked for above
+            raise GraspError("the footprint returned no local slab extent")
         ratio = chord / np.maximum(np.where(near.count > 0, near.hi - near.lo, 0.0), 1e-9)
         q_chord = cone_quality(np.minimum(ratio + _CHORD_TOLERANCE, 1.0), cos_mu)
         q = q_flush * q_chord * c.quality

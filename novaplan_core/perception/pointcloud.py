@@ -38,12 +38,15 @@ def sample_depth_median(depth: np.ndarray, uv: np.ndarray, mask: np.ndarray, rad
     uu, vv = np.clip(uu, 0, w - 1), np.clip(vv, 0, h - 1)
     vals = depth[vv, uu].astype(np.float64)
     good = inside & mask[vv, uu] & (vals > 0)
-    vals[~good] = np.nan
-    out = np.zeros(len(uv))
-    has = good.any(axis=1)
-    if has.any():
-        out[has] = np.nanmedian(vals[has], axis=1)
-    return out
+    # The median of each row's valid values: sorted, the invalid ones (inf) go last; the mean of the
+    # two middle valid values (the same one twice for an odd count), as np.nanmedian gives.
+    vals[~good] = np.inf
+    vals.sort(axis=1)
+    n_good = np.count_nonzero(good, axis=1)
+    rows = np.arange(len(vals))
+    lo = vals[rows, np.maximum(n_good - 1, 0) // 2]
+    hi = vals[rows, n_good // 2]
+    return np.where(n_good > 0, (lo + hi) / 2.0, 0.0)
 
 
 def depth_to_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None = None, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:

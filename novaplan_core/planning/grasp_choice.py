@@ -23,7 +23,7 @@ from novaplan_core.perception.scene_state import PerceivedObject
 from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning.grounding import GRIPPER_OPEN
 from novaplan_core.robot.kinematics import Fr3Kinematics
-from novaplan_core.robot.trajectory import plan_joint_trajectory
+from novaplan_core.robot.trajectory import check_ik_path
 from novaplan_core.types import Observation
 
 SCENE_RADIUS_M = 0.25
@@ -71,13 +71,15 @@ def _path_reachable(kin: Fr3Kinematics, T: np.ndarray, lift: np.ndarray, q0: np.
 
     The planner refuses a path on which a joint jumps more than 0.5 rad between samples (a side
     approach to a handle, a tilted grasp near the base), so the approach and the straight descent
-    are planned here, as the motion planner will: the approach straight, else in joint space.
+    are planned here, as the motion planner will: the approach straight, else in joint space. Only the
+    plan's IK walk runs (``check_ik_path``: the part that can fail); the step's timed plan is made once,
+    for the grasp chosen.
     """
     for T_try in (T, T @ _HALF_TURN):
         for joint_approach in (False, True):
             try:
-                plan_joint_trajectory(kin, np.array([T_try @ lift, T_try]), np.full(2, GRIPPER_OPEN), q0, cfg.motion,
-                                      approach_in_joint_space=joint_approach)
+                check_ik_path(kin, np.array([T_try @ lift, T_try]), np.full(2, GRIPPER_OPEN), q0, cfg.motion,
+                              approach_in_joint_space=joint_approach)
             except IKError:
                 continue
             return T_try

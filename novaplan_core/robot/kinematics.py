@@ -167,6 +167,16 @@ class Fr3Kinematics:
         self._data = pm.createData()
         self.frame_ids = {n: pm.getFrameId(n) for n in FRAME_NAMES}
         self._tcp = self.frame_ids["tcp"]
+        # The chain as arrays for the batched FK below: per joint its placement in the parent joint's
+        # frame and its unit axis (joint frame); the TCP's placement in the last joint's frame.
+        self._chain_T = np.stack([pm.jointPlacements[j].homogeneous for j in joint_ids])
+        self._chain_axis = np.stack([
+            np.array([0.0, 0.0, 1.0]) if pm.joints[j].shortname() == "JointModelRZ"
+            else np.asarray(pm.joints[j].extract().axis, dtype=float) for j in joint_ids
+        ])
+        if int(pm.frames[self._tcp].parentJoint) != j7:
+            raise ModelLoadError("the tcp frame is not attached to fr3_joint7")
+        self._T_j7_tcp = pm.frames[self._tcp].placement.homogeneous.copy()
 
     @staticmethod
     def _is_below(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
@@ -203,6 +213,44 @@ class Fr3Kinematics:
     def fk(self, q: np.ndarray) -> np.ndarray:
         """T_world_tcp (4, 4) for joint angles q (7,) rad."""
         return self._placement(q, self._tcp)
+
+    def _joint_frames_batch(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World placements of the 7 joint frames and of the TCP for (N, 7) q: ((N, 7, 4, 4), (N, 4, 4))."""
+        qs = np.asarray(qs, dtype=float)
+        if qs.ndim != 2 or qs.shape[1] != 7 or not np.all(np.isfinite(qs)):
+            raise ConfigError(f"qs has shape {qs.shape} or non-finite values; expected finite (N, 7) rad")
+        n = len(qs)
+        T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+        Ts_joint = np.empty((n, 7, 4, 4))
+        c, s = np.cos(qs), np.sin(qs)
+        for j in range(7):
+            a = self._chain_axis[j]
+            K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            # Rodrigues: R = I + sin(q) K + (1 - cos(q)) K^2, as pinocchio's revolute joints
+            R = (np.eye(3)[None] + s[:, j, None, None] * K[None]
+                 + (1.0 - c[:, j])[:, None, None] * (K @ K)[None])
+            T = T @ self._chain_T[j]
+            T[:, :3, :3] = T[:, :3, :3] @ R
+            Ts_joint[:, j] = T
+        return Ts_joint, T @ self._T_j7_tcp
+
+    def fk_batch(self, qs: np.ndarray) -> np.ndarray:
+        """T_world_tcp (N, 4, 4) for (N, 7) joint angles, rad (``fk`` of each row, vectorised)."""
+        return self._joint_frames_batch(qs)[1]
+
+    def tcp_linear_velocities(self, qs: np.ndarray, qds: np.ndarray) -> np.ndarray:
+        """(N, 3) TCP linear velocity in the world, m/s, for (N, 7) q (rad) and qd (rad/s).
+
+        The same as ``jacobian(q)[:3] @ qd`` per row: revolute joint j at world position p_j with world
+        axis a_j moves the TCP (at p) at qd_j a_j x (p - p_j).
+        """
+        Ts_joint, T_tcp = self._joint_frames_batch(qs)
+        qds = np.asarray(qds, dtype=float)
+        if qds.shape != (len(Ts_joint), 7):
+            raise ConfigError(f"qds has shape {qds.shape}; expected {(len(Ts_joint), 7)} rad/s")
+        axes_w = np.einsum("njab,jb->nja", Ts_joint[:, :, :3, :3], self._chain_axis)
+        lever = T_tcp[:, None, :3, 3] - Ts_joint[:, :, :3, 3]
+        return np.einsum("nja,nj->na", np.cross(axes_w, lever), qds)
 
     def fk_frame(self, q: np.ndarray, name: str) -> np.ndarray:
         """T_world_<name> (4, 4); name in :data:`FRAME_NAMES` (links, "gripper", "tcp", "attachment_site")."""

@@ -56,6 +56,8 @@ RAMP_S = 0.25
 """Acceleration / deceleration time of each run's trapezoidal time law, seconds."""
 STOP_COS = 0.8
 """Consecutive joint-space directions with a cosine below this make the arm stop between them."""
+_TCP_SPEED_SAMPLES = (2, 4, 6)
+"""Of the 9 samples per knot interval, those where the TCP speed is checked (Jacobians are costly)."""
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -194,42 +196,31 @@ def _joint_segment(q_from: np.ndarray, q_to: np.ndarray) -> list[np.ndarray]:
     return [q_from + (q_to - q_from) * (k / n) for k in range(1, n + 1)]
 
 
-def plan_joint_trajectory(
-    kin: Fr3Kinematics,
-    Ts_world_tcp: np.ndarray,
-    gripper: np.ndarray,
-    q_start: np.ndarray,
-    cfg: MotionConfig,
-    *,
-    q_last: np.ndarray | None = None,
-    approach_in_joint_space: bool = False,
-) -> JointTrajectory:
-    """Plan a timed joint trajectory through TCP waypoints, starting at rest at q_start.
+@dataclass(frozen=True)
+class _Knots:
+    """The IK-solved knots of a path (steps 1-3 of ``plan_joint_trajectory``), before timing."""
 
-    Args:
-        kin: FR3 kinematics.
-        Ts_world_tcp: (N, 4, 4) TCP waypoints T_world_tcp, N >= 1.
-        gripper: (N,) half-opening per finger at each waypoint, metres in [0, 0.0425]. The
-            command steps to the new value at the start of the segment leading to the
-            waypoint, so give a closing/opening its own segment (same pose twice).
-        q_start: (7,) current joint angles, rad; the first sample (gripper[0] there).
-        cfg: velocity_scale, max_ee_speed_mps and the IK settings.
-        q_last: (7,) joint angles of the last waypoint (e.g. the park pose, HOME_QPOS), reached
-            in joint space from the one before: a retreat to park from a turned wrist, straight in
-            Cartesian space, can pass a pose where the IK flips branch. The last TCP waypoint
-            is then ignored (give its FK); the safety check still covers the swept arm.
-        approach_in_joint_space: reach the first waypoint (a pre-grasp pose in free space) in joint
-            space from q_start, at its IK solution nearest q_start, instead of straight in Cartesian
-            space, which from a far-turned wrist can pass a singular pose where the IK flips branch.
+    Q: list[np.ndarray]
+    """Per knot, (7,) joint angles, rad; knot 0 is q_start."""
+    dt_nom: list[float]
+    """Per knot, the nominal duration of the sub-step ending there, s (0 for knot 0)."""
+    gripper: list[float]
+    """Per knot, the gripper command, metres."""
+    segment: list[int]
+    """Per knot, the waypoint segment it ends in (-1 for knot 0)."""
+    gvals: list[float]
+    """Gripper value at q_start, then at each waypoint, metres."""
+    vmax: np.ndarray
+    """(7,) joint speed limits the durations use, rad/s."""
+    amax: np.ndarray
+    """(7,) joint acceleration limits, rad/s^2."""
 
-    Returns:
-        The resampled trajectory (``SAMPLE_RATE_HZ``), at rest at both ends.
 
-    Raises:
-        IKError: a waypoint (or an interpolated pose) has no IK solution, or the solution
-            flips branch (a joint jumps more than 0.5 rad between consecutive samples).
-        ConfigError: malformed inputs.
-    """
+def _ik_knots(
+    kin: Fr3Kinematics, Ts_world_tcp: np.ndarray, gripper: np.ndarray, q_start: np.ndarray, cfg: MotionConfig,
+    *, q_last: np.ndarray | None = None, approach_in_joint_space: bool = False,
+) -> _Knots:
+    """Validate the inputs, densify the path and IK every sub-step (arguments and errors as ``plan_joint_trajectory``)."""
     Ts = np.asarray(Ts_world_tcp, dtype=float)
     g = np.asarray(gripper, dtype=float).reshape(-1)
     q0 = np.asarray(q_start, dtype=float)
@@ -287,6 +278,66 @@ def plan_joint_trajectory(
             if seg_t < GRIPPER_SETTLE_S:
                 for k in range(first, len(dt_nom)):
                     dt_nom[k] *= GRIPPER_SETTLE_S / seg_t
+    return _Knots(Q=Q, dt_nom=dt_nom, gripper=knot_g, segment=knot_seg, gvals=gvals, vmax=vmax, amax=amax)
+
+
+def check_ik_path(
+    kin: Fr3Kinematics, Ts_world_tcp: np.ndarray, gripper: np.ndarray, q_start: np.ndarray, cfg: MotionConfig,
+    *, q_last: np.ndarray | None = None, approach_in_joint_space: bool = False,
+) -> None:
+    """Raise exactly the ``IKError`` that ``plan_joint_trajectory`` with these arguments would, without timing the path.
+
+    The IK walk (every densified sub-step, with the branch-flip test) is the only part of the plan that
+    can fail for a reachable set of waypoints; the time law and the spline after it cannot. A
+    reachability test therefore needs only this walk, and the timed plan is made once, for the winner.
+
+    Raises:
+        IKError: as ``plan_joint_trajectory``.
+        ConfigError: malformed inputs.
+    """
+    _ik_knots(kin, Ts_world_tcp, gripper, q_start, cfg, q_last=q_last, approach_in_joint_space=approach_in_joint_space)
+
+
+def plan_joint_trajectory(
+    kin: Fr3Kinematics,
+    Ts_world_tcp: np.ndarray,
+    gripper: np.ndarray,
+    q_start: np.ndarray,
+    cfg: MotionConfig,
+    *,
+    q_last: np.ndarray | None = None,
+    approach_in_joint_space: bool = False,
+) -> JointTrajectory:
+    """Plan a timed joint trajectory through TCP waypoints, starting at rest at q_start.
+
+    Args:
+        kin: FR3 kinematics.
+        Ts_world_tcp: (N, 4, 4) TCP waypoints T_world_tcp, N >= 1.
+        gripper: (N,) half-opening per finger at each waypoint, metres in [0, 0.0425]. The
+            command steps to the new value at the start of the segment leading to the
+            waypoint, so give a closing/opening its own segment (same pose twice).
+        q_start: (7,) current joint angles, rad; the first sample (gripper[0] there).
+        cfg: velocity_scale, max_ee_speed_mps and the IK settings.
+        q_last: (7,) joint angles of the last waypoint (e.g. the park pose, HOME_QPOS), reached
+            in joint space from the one before: a retreat to park from a turned wrist, straight in
+            Cartesian space, can pass a pose where the IK flips branch. The last TCP waypoint
+            is then ignored (give its FK); the safety check still covers the swept arm.
+        approach_in_joint_space: reach the first waypoint (a pre-grasp pose in free space) in joint
+            space from q_start, at its IK solution nearest q_start, instead of straight in Cartesian
+            space, which from a far-turned wrist can pass a singular pose where the IK flips branch.
+
+    Returns:
+        The resampled trajectory (``SAMPLE_RATE_HZ``), at rest at both ends.
+
+    Raises:
+        IKError: a waypoint (or an interpolated pose) has no IK solution, or the solution
+            flips branch (a joint jumps more than 0.5 rad between consecutive samples).
+        ConfigError: malformed inputs.
+    """
+    knots = _ik_knots(kin, Ts_world_tcp, gripper, q_start, cfg, q_last=q_last,
+                      approach_in_joint_space=approach_in_joint_space)
+    Q, dt_nom, knot_g, knot_seg, gvals = knots.Q, knots.dt_nom, knots.gripper, knots.segment, knots.gvals
+    vmax, amax = knots.vmax, knots.amax
     Q_arr, dt_arr = np.array(Q), np.array(dt_nom)
     seg_arr, g_arr = np.array(knot_seg), np.array(knot_g)
 
@@ -332,7 +383,7 @@ def plan_joint_trajectory(
     # Gripper value of the knot interval containing t (the new value holds right after a knot).
     k_of_t = np.clip(np.searchsorted(times, t_out, side="left"), 0, K - 1)
     g_out = g_arr[k_of_t]
-    Ts_out = np.stack([kin.fk(qi) for qi in q_out])
+    Ts_out = kin.fk_batch(q_out)
     return JointTrajectory(times=t_out, q=q_out, qd=qd_out, gripper=g_out, Ts_world_tcp=Ts_out)
 
 
@@ -353,11 +404,9 @@ def _interval_speed_ratios(
     ratio = np.maximum(ratio, np.sqrt(np.abs(qdd.reshape(K - 1, 2, 7) / amax).max(axis=(1, 2))))
     # TCP linear speed at the interval midpoints and ends (Jacobian evaluations are costly).
     q_mid = spl(t_fine).reshape(K - 1, len(u), 7)
-    for j in (2, 4, 6):
-        for k in range(K - 1):
-            v = kin.jacobian(q_mid[k, j])[:3] @ qd[k, j]
-            ratio[k] = max(ratio[k], float(np.linalg.norm(v)) / ee_max)
-    return ratio
+    at = list(_TCP_SPEED_SAMPLES)
+    v = kin.tcp_linear_velocities(q_mid[:, at].reshape(-1, 7), qd[:, at].reshape(-1, 7))
+    return np.maximum(ratio, np.linalg.norm(v, axis=1).reshape(K - 1, len(at)).max(axis=1) / ee_max)
 
 
-__all__ = ["JointTrajectory", "hold", "plan_joint_trajectory"]
+__all__ = ["JointTrajectory", "check_ik_path", "hold", "plan_joint_trajectory"]
