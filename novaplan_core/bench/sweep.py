@@ -15,6 +15,7 @@ a growth above the factor's is worse than linear.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import statistics
 import time
@@ -64,6 +65,8 @@ def time_point(frames: int, resolution: tuple[int, int], rollouts: int, repeats:
     from novaplan_core.planning.images import flow_image
     from novaplan_core.robot.kinematics import Fr3Kinematics
     from novaplan_core.robot.trajectory import plan_joint_trajectory
+    from novaplan_core.sim.hand_estimator import video_intrinsics
+    from novaplan_core.sim.render import RGBDCamera
     from novaplan_core.sim.video_model import FlawRates, SimVideoModel
     from novaplan_core.sim.world import SimWorld
     from novaplan_core.types import Proposal
@@ -73,8 +76,18 @@ def time_point(frames: int, resolution: tuple[int, int], rollouts: int, repeats:
     w, h = resolution
     world = SimWorld(seed)
     obs = world.observe()
+    # MuJoCo's offscreen buffer is the model's offwidth x offheight (the scene builds it at 640x480): a larger
+    # camera renders into a buffer too small for it, and its frames come out mostly garbage
+    vis = world.model.vis.global_
+    vis.offwidth, vis.offheight = max(int(vis.offwidth), w), max(int(vis.offheight), h)
     if (w, h) != (obs.intrinsics.width, obs.intrinsics.height):
-        obs = obs.resized(w, h)
+        # The observation is rendered at the video's size by the same camera: MuJoCo keeps the vertical field
+        # of view, so 1280x720 sees more on the sides than a stretched 640x480 (obs.resized keeps 4:3 only).
+        camera = RGBDCamera(world.model, world.scene.camera_id, w, h)
+        with world.lock:
+            rgb, depth_m = camera.render(world.data)
+        camera.close()
+        obs = dataclasses.replace(obs, rgb=rgb, depth=depth_m, intrinsics=video_intrinsics(w, h))
     K = obs.intrinsics
     video = SimVideoModel(world, FlawRates.none(), resolution=(w, h))
     proposal = Proposal(
