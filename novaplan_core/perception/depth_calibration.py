@@ -34,7 +34,13 @@ class DepthCalibration:
 
     def apply(self, depth_gen: np.ndarray) -> np.ndarray:
         """Metric depth (same shape, float32 metres) for generated depth of any frame(s)."""
-        return (self.s * depth_gen + self.t).astype(np.float32)
+        d = np.asarray(depth_gen)
+        if d.dtype != np.float32:
+            return (self.s * d + self.t).astype(np.float32)
+        # float32 in: the same float32 multiply and add as ``s * d + t``, into one buffer (no copy)
+        out = np.multiply(d, self.s)
+        out += self.t
+        return out
 
 
 def calibration_mask(depth_gen0: np.ndarray, depth_sensor0: np.ndarray, cfg: DepthCalibrationConfig) -> np.ndarray:

@@ -23,12 +23,13 @@ def flow_image(first_frame: np.ndarray, tracks: Tracks2D, max_tracks: int = 48, 
     T, n, _ = tracks.uv.shape
     rng = np.random.default_rng(seed)
     pick: np.ndarray = rng.choice(n, size=min(n, max_tracks), replace=False) if n else np.zeros(0, dtype=int)
+    colours = [_rainbow(t, T) for t in range(T)]  # one per frame, not per drawn segment
     for i in pick:
         for t in range(1, T):
             if tracks.visible[t, i] and tracks.visible[t - 1, i]:
                 a = tuple(int(x) for x in np.rint(tracks.uv[t - 1, i]))
                 b = tuple(int(x) for x in np.rint(tracks.uv[t, i]))
-                cv2.line(img, a, b, _rainbow(t, T), 2, cv2.LINE_AA)
+                cv2.line(img, a, b, colours[t], 2, cv2.LINE_AA)
         last = np.flatnonzero(tracks.visible[:, i])
         if last.size:
             c = tuple(int(x) for x in np.rint(tracks.uv[last[-1], i]))
