@@ -220,23 +220,43 @@ def _run_services(args: argparse.Namespace) -> int:
     return EXIT_EPISODE_ERROR if summary["errors"] else 0
 
 
+def _console_common(args: argparse.Namespace) -> dict[str, Any]:
+    """``ConsoleApp`` keyword arguments both console paths share: the API, its token and the guards."""
+    return {"api_port": args.api_port if args.api_port >= 0 else None, "api_token": args.token,
+            "allowed_origins": tuple(args.allowed_origin), "allowed_hosts": tuple(args.allowed_host),
+            "max_clients": args.max_clients}
+
+
+def _console_services(args: argparse.Namespace) -> Any:
+    """``novaplan console --backends services``: the handoff cell and the adapters (``app.services_console``)."""
+    from app.services_console import ServicesEpisode
+
+    if args.rerun is not None:
+        raise NovaPlanError(f"--rerun {args.rerun}: the live rerun stream mirrors the simulated world's bodies; with "
+                            "--backends services record the run and use `novaplan export-rrd RUN_DIR OUT.rrd`")
+    return ServicesEpisode.from_args(args)
+
+
 def cmd_console(args: argparse.Namespace) -> int:
     from app.console import ConsoleApp
-    from novaplan_core.sim.injection import parse_injections
 
     cfg = _config(args)
-    proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
-    for role in ("video", "robot", "vlm"):
-        if getattr(args, role) not in ("sim", "offline"):
-            raise NovaPlanError(f"--{role} {getattr(args, role)}: the console drives the simulated world only, so far; "
-                                "use real backends with `novaplan run`")
-    app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
-                     runs_root=Path(args.runs_dir), grasp_proposer=proposer,
-                     segmenter=make_segmenter(args.segmenter, args.segmenter_weights, _models_config(args)),
-                     api_port=args.api_port if args.api_port >= 0 else None, api_token=args.token,
-                     allowed_origins=tuple(args.allowed_origin), allowed_hosts=tuple(args.allowed_host),
-                     max_clients=args.max_clients,
-                     injections=parse_injections(args.inject), goal=args.goal)
+    segmenter = make_segmenter(args.segmenter, args.segmenter_weights, _models_config(args))
+    if args.backends == "services":
+        app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
+                         runs_root=Path(args.runs_dir), segmenter=segmenter, **_console_common(args),
+                         goal=args.goal, services=_console_services(args))
+    else:
+        from novaplan_core.sim.injection import parse_injections
+
+        proposer = make_grasp_proposer(args.grasp, cfg.grasp) if args.grasp != "sim" else None
+        for role in ("video", "robot", "vlm"):
+            if getattr(args, role) not in ("sim", "offline"):
+                raise NovaPlanError(f"--{role} {getattr(args, role)}: the console's default is the simulated world; "
+                                    "for real backends give --backends services")
+        app = ConsoleApp(host=args.host, port=args.port, task_name=args.task, seed=args.seed, cfg=cfg,
+                         runs_root=Path(args.runs_dir), grasp_proposer=proposer, segmenter=segmenter,
+                         **_console_common(args), injections=parse_injections(args.inject), goal=args.goal)
     stream = None
     signals = contextlib.ExitStack()
     try:
@@ -479,8 +499,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print one JSON summary as the last stdout line")
     run.set_defaults(func=cmd_run)
 
-    con = sub.add_parser("console", help="start the viser operator console on the simulated world",
-                         formatter_class=_HelpFormatter)
+    con = sub.add_parser("console", help="start the viser operator console on the simulated world, or with "
+                                         "--backends services on a cell behind the file handoff",
+                         formatter_class=_HelpFormatter,
+                         description="The viser operator console over one episode; the operator approves every step.\n\n"
+                                     "--backends services: the episode runs on the cell behind the file handoff with\n"
+                                     "every role through its adapter (the role defaults and per-role flags of\n"
+                                     "`novaplan run --backends services`; start the far side with `novaplan sim serve`).\n"
+                                     "The 3D view draws the robot from the controller's observed joints and the objects\n"
+                                     "as the camera's cloud; --inject and --rerun need the simulated world and are refused.")
     common(con)
     con.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     con.add_argument("--port", type=int, default=8080, help="HTTP port of the console (default 8080)")

@@ -58,6 +58,7 @@ import trimesh
 import viser.transforms as vtf
 
 from novaplan_core.atomic import TornArtifact, load_json, load_npz, load_rgb, read_jsonl
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import NovaPlanError
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.recording_artifacts import (
@@ -71,7 +72,7 @@ from novaplan_core.recording_artifacts import (
     read_observation,
 )
 from novaplan_core.robot.kinematics import LINK_NAMES, Fr3Kinematics
-from novaplan_core.sim.scene import GRIPPER_STROKE, CameraIntrinsics, camera_pose, default_intrinsics
+from novaplan_core.robot_model.gripper import GRIPPER_STROKE
 
 if TYPE_CHECKING:
     from novaplan_core.planning.loop import EpisodeEvent
@@ -517,8 +518,11 @@ def _export_step(r: _Recorder, run: Path, step: int, events: Sequence[dict], mis
     when = _When(step, sim_time=t0)
     if obs is None:
         missing.append(f"{sd.name}/observation.npz")
-    T_world_cam = obs.T_world_cam if obs is not None else camera_pose()
-    K = _intrinsics(obs) if obs is not None else default_intrinsics()
+        from novaplan_core.sim.scene import camera_pose, default_intrinsics  # deferred: only a torn run needs them
+
+        T_world_cam, K = camera_pose(), default_intrinsics()  # the simulated camera's, for want of the record
+    else:
+        T_world_cam, K = obs.T_world_cam, _intrinsics(obs)
     start = _png(sd / "start.png", torn)
     if start is not None or obs is not None:
         r.camera(when, start[1] if start else None, start[0] if start else None, obs, T_world_cam, K)
@@ -682,6 +686,8 @@ class LiveRerunStreamer:
         self._log_path: Path | None = None
         self._log_offset = 0
         self._log_events: list[dict] = []
+        from novaplan_core.sim.scene import camera_pose  # the live stream mirrors the simulated world
+
         self._t_world_cam = camera_pose()
         self._waypoints: np.ndarray | None = None
         self._tcp: list[np.ndarray] = []

@@ -25,8 +25,8 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from app.console.observed_arm import MirroredWorld
 from novaplan_core.grasping.gripper_model import BOX_HALVES, PAD_HALF, box_centres
-from novaplan_core.sim.world import SimWorld
 
 MAX_DRAWN = 500
 """Most candidates drawn per group (kept: the best by score; filtered: an even sample)."""
@@ -119,7 +119,7 @@ def _poses(Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class GraspView:
     """The grasp candidates of the pending grasp choice, and the planned motion's ghost arm."""
 
-    def __init__(self, server: viser.ViserServer, world: SimWorld):
+    def __init__(self, server: viser.ViserServer, world: MirroredWorld):
         self._server = server
         self._world = world
         self._verts, self._faces = gripper_mesh()

@@ -21,10 +21,10 @@ import viser
 
 from app.recording import RobotPoser, event_text, read_events
 from novaplan_core.atomic import TornArtifact, load_npz, load_rgb
+from novaplan_core.camera import CameraIntrinsics
 from novaplan_core.errors import ConfigError
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.recording_artifacts import OBSERVATION_FILE, read_observation
-from novaplan_core.sim.scene import CameraIntrinsics
 
 STEP_IMAGES = ("grid_scored.png", "flow.png", "start.png", "after.png", "selected_rollout/end_frame_rgb.png")
 """Images a step directory may hold, in the order the replay offers them."""

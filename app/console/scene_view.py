@@ -18,7 +18,7 @@ import viser
 import viser.transforms as vtf
 from mjviser import ViserMujocoScene
 
-from novaplan_core.sim.world import SimWorld
+from app.console.observed_arm import MirroredWorld
 from novaplan_core.types import Observation
 
 MAX_CLOUD_POINTS = 30_000
@@ -108,7 +108,7 @@ def _distinct_points(points: np.ndarray, min_step_m: float = 1e-3) -> np.ndarray
 class SceneView:
     """Owns every scene-tree node of the console (robot mirror and overlays)."""
 
-    def __init__(self, server: viser.ViserServer, world: SimWorld):
+    def __init__(self, server: viser.ViserServer, world: MirroredWorld):
         self._server = server
         self._world = world
         # mjviser rescales the model's visual options in place; give it a private copy

@@ -32,6 +32,7 @@ from app.console.goal_box import GoalBox
 from app.console.grasp_panel import GraspPanel
 from app.console.grasp_view import GraspView, key_configurations
 from app.console.hand_view import HandView
+from app.console.observed_arm import MirroredWorld, ObservedArm
 from app.console.panel_base import KindPanel
 from app.console.proposal_panel import ProposalPanel
 from app.console.pump import UiPump
@@ -47,13 +48,13 @@ from app.console.ws_guard import ClientCounter, guarded_viser_server
 from app.guard import MAX_WS_CLIENTS, RequestGuard
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError, GoalError
-from novaplan_core.sim.injection import Injection
-from novaplan_core.sim.tasks import make_task, make_world
-from novaplan_core.sim.world import SimWorld
 from novaplan_core.supervisor import Decision, DecisionRequest, OperatorSession
 
 if TYPE_CHECKING:
+    from app.services_console import ServicesEpisode
     from novaplan_core.planning.loop import EpisodeEvent, EpisodeResult, EpisodeRunner
+    from novaplan_core.sim.injection import Injection
+    from novaplan_core.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,11 @@ class ConsoleApp:
         max_clients: Most concurrent WebSocket clients, per server (viser's and the API's event stream).
         goal: The goal in the operator's words on the task's scene (None: the task's own goal); the
             "Goal" box starts with it and stays editable while no episode runs.
+        services: run the episode on this handoff cell with every role through its adapter
+            (``app.services_console``, ``--backends services``) instead of the simulated world: the 3D
+            view draws the robot from the cell's observed joints and the objects only as the camera's
+            cloud; ``task_name`` and ``grasp_proposer`` are the services'; injections are refused and
+            the goal goes to the planner unchecked (no simulated scene to check it on).
     """
 
     def __init__(
@@ -113,7 +119,12 @@ class ConsoleApp:
         allowed_hosts: tuple[str, ...] = (),
         max_clients: int = MAX_WS_CLIENTS,
         goal: str | None = None,
+        services: ServicesEpisode | None = None,
     ):
+        if services is not None and injections:
+            raise ConfigError(f"injections {[str(i) for i in injections]}: failures are injected into the simulated "
+                              "world, which a services console does not have (give them to the controller's side)")
+        self._services = services
         self._injections = tuple(injections)
         self._guard = RequestGuard(host, allowed_origins=allowed_origins, allowed_hosts=allowed_hosts)
         """Host/Origin policy of both servers; their ports are added once bound."""
@@ -129,11 +140,19 @@ class ConsoleApp:
         self._cfg = cfg or NovaPlanConfig()
         self._runs_root = Path(runs_root)
         self._autostart = autostart
-        base_task = make_task(task_name, seed)
-        self._task_goal = base_task.goal
-        self._goal = goal.strip() if goal and goal.strip() else base_task.goal
+        self._world: SimWorld | None = None
+        self._mirror: MirroredWorld
+        if services is not None:
+            self._task_goal = services.goal
+            self._mirror = ObservedArm(services.cell.model)  # the robot as the handoff reports it
+        else:
+            from novaplan_core.sim.tasks import make_task, make_world  # the simulated world's path only
+
+            base_task = make_task(task_name, seed)
+            self._task_goal = base_task.goal
+            self._world = self._mirror = make_world(base_task, seed)  # the task's scene, props included
+        self._goal = goal.strip() if goal and goal.strip() else self._task_goal
         self._goal_box: GoalBox | None = None
-        self._world = make_world(base_task, seed)  # the task's scene, props included
         self._session = OperatorSession()
         self._session.listeners.append(self._on_request)
         self._progress_view: RolloutProgressView | None = None
@@ -167,8 +186,25 @@ class ConsoleApp:
 
     @property
     def world(self) -> SimWorld:
-        """The live simulated world (take ``world.lock`` to read ``world.data``)."""
+        """The live simulated world (take ``world.lock`` to read ``world.data``).
+
+        Raises:
+            ConfigError: a services console has no simulated world (see ``mirror``).
+        """
+        if self._world is None:
+            raise ConfigError("this console runs through the services (--backends services): it has no simulated "
+                              "world; its 3D view mirrors the robot's observed joints (ConsoleApp.mirror)")
         return self._world
+
+    @property
+    def mirror(self) -> MirroredWorld:
+        """What the 3D view draws: the simulated world, or the robot posed from the cell's observations."""
+        return self._mirror
+
+    @property
+    def services(self) -> ServicesEpisode | None:
+        """The handoff cell and roles of a services console (None on the simulated world)."""
+        return self._services
 
     @property
     def session(self) -> OperatorSession:
@@ -255,8 +291,10 @@ class ConsoleApp:
         self._control = control = ControlGate(server, self._api_token, order=self._decisions.control_order)
         self._goal_box = GoalBox(server, self._goal, self._task_goal, control=control,
                                  order=self._decisions.control_order + 0.1)
-        self._scene = SceneView(server, self._world)
-        self._grasp_view = GraspView(server, self._world)
+        self._scene = SceneView(server, self._mirror)
+        self._grasp_view = GraspView(server, self._mirror)
+        if self._services is not None:
+            self._add_services_note(server)
         submit = self._submit
         # Panels in the loop's order within a step; the rollout images sit under the rollout choice.
         panels: list[KindPanel] = [ProposalPanel(server, submit=submit, gate=gate, control=control)]
@@ -282,7 +320,7 @@ class ConsoleApp:
                              + [decisions.abort, decisions.pause, decisions.auto_approve, decisions.start])
         for panel in panels:  # the pending decision's folder moves up under the status line
             panel.pending_order = self._decisions.pending_order
-        self._replay = ReplayPanel(server, self._runs_root, self._world.model)
+        self._replay = ReplayPanel(server, self._runs_root, self._mirror.model)
         add_layer_controls(server, self._scene)
         self._pump.start()
         if self._api_port is not None:
@@ -313,30 +351,65 @@ class ConsoleApp:
                 raise RuntimeError("this console already ran its episode; start a new console for another")
             # Deferred: the loop pulls in the whole pipeline, which the UI modules do not need.
             from novaplan_core.planning.loop import EpisodeRunner
-            from novaplan_core.sim.tasks import make_task
 
-            task = self._task_with_goal(make_task(self._task_name, self._seed))
-            self._recorder = RecordingImaginer(self._world.default_imaginer())  # the viewer's videos
-            self._runner = EpisodeRunner(
-                self._world,
-                task,
-                self._session,
-                self._cfg,
-                runs_root=self._runs_root,
-                seed=self._seed,
-                listeners=[self._on_event],
-                realtime_factor=self._realtime_factor,
-                grasp_proposer=self._grasp_proposer,
-                imaginer=self._recorder,
-                segmenter=self._segmenter,
-                injections=self._injections,
-            )
+            if self._services is not None:
+                self._runner = self._services_runner(EpisodeRunner)
+            else:
+                from novaplan_core.sim.tasks import make_task
+
+                world = self.world
+                task = self._task_with_goal(make_task(self._task_name, self._seed))
+                self._recorder = RecordingImaginer(world.default_imaginer())  # the viewer's videos
+                self._runner = EpisodeRunner(
+                    world,
+                    task,
+                    self._session,
+                    self._cfg,
+                    runs_root=self._runs_root,
+                    seed=self._seed,
+                    listeners=[self._on_event],
+                    realtime_factor=self._realtime_factor,
+                    grasp_proposer=self._grasp_proposer,
+                    imaginer=self._recorder,
+                    segmenter=self._segmenter,
+                    injections=self._injections,
+                )
             if self._paused:
                 self._runner.paused.set()
             self._thread = threading.Thread(target=self._run_episode, name="episode", daemon=True)
             self._thread.start()
         if self._decisions is not None:
             self._decisions.set_start_available(False)
+
+    def _services_runner(self, runner_cls: type[EpisodeRunner]) -> EpisodeRunner:
+        """The episode on the handoff cell, every role through its adapter (the goal box's text to the planner)."""
+        services = self._services
+        if services is None:
+            raise ConfigError("not a services console: its episode runs on the simulated world")
+        goal = (self._goal_box.value if self._goal_box is not None else self._goal) or self._task_goal
+        self._goal = goal
+        task = services.task(self._seed, goal=goal)
+        roles = services.runner_roles(task, self._cfg)
+        self._recorder = RecordingImaginer(roles.pop("imaginer"))  # the viewer's videos
+        if self._goal_box is not None:
+            if goal != self._task_goal:
+                self._goal_box.show("Sent to the planner as written: a services console has no simulated scene "
+                                    "to check a goal on.")
+            self._goal_box.set_editable(False)
+        return runner_cls(services.cell, task, self._session, self._cfg, runs_root=self._runs_root, seed=self._seed,
+                          listeners=[self._on_event], imaginer=self._recorder, segmenter=self._segmenter, **roles)
+
+    def _add_services_note(self, server: viser.ViserServer) -> None:
+        """Say in the panel and in the 3D view what a services console shows, and what it cannot."""
+        services = self._services
+        if services is None:
+            return
+        server.gui.add_markdown(
+            f"**Services:** {services.describe()}. The robot is drawn from the controller's observed joints and "
+            "the objects only as the camera's point cloud: no simulated twin, so no object meshes, no failure "
+            "injection and no goal check on a simulated scene.")
+        server.scene.add_label("/services/note", "robot: observed joints (file handoff); objects: camera cloud only "
+                               "(no simulated twin)", position=(0.0, 0.0, 1.15))
 
     def _task_with_goal(self, task: Any) -> Any:
         """``task``, or its scene with the goal box's text when that differs from the task's goal.
@@ -353,7 +426,7 @@ class ConsoleApp:
 
         free = GoalTask(task, self._goal)
         try:
-            plan = check_goal_in_scene(free, self._world, self._seed)
+            plan = check_goal_in_scene(free, self.world, self._seed)
         except GoalError as exc:
             if self._goal_box is not None:
                 self._goal_box.show(f"**Goal refused:** {exc}")
@@ -489,6 +562,8 @@ class ConsoleApp:
                 self._hand_view.clear()
             scene.clear_path()  # the last step's planned path is not this step's
             scene.show_observation(data["obs"])
+            if isinstance(self._mirror, ObservedArm):  # the cell's joints: what the controller reports
+                self._mirror.update(data["obs"].q, data["obs"].gripper)
             scene.sync_robot()
             if self._grasp_view is not None:
                 self._grasp_view.clear_ghost()
@@ -523,9 +598,13 @@ class ConsoleApp:
             if self._grasp_view is not None:
                 self._grasp_view.clear_ghost()
             scene.mark_cloud_stale(event.step)  # the arm moved: the cloud is from before
+            self._pose_from_handoff(event.step)
             scene.sync_robot()
         elif event.kind == "verification" and data.get("after") is not None:
             scene.show_observation(data["after"])  # a loop that publishes the post-motion observation
+            if isinstance(self._mirror, ObservedArm):
+                self._mirror.update(data["after"].q, data["after"].gripper)
+            scene.sync_robot()
         elif event.kind in ("episode_done", "error", "aborted"):
             self._disable_decisions()
             scene.sync_robot()
@@ -555,6 +634,24 @@ class ConsoleApp:
 
             choice.rescore.on_click(rescored_in_panel)
         return viewer
+
+    def _pose_from_handoff(self, step: int) -> None:
+        """After a handed-over motion, pose the observed arm at the joints the controller reported.
+
+        The loop logs them as the step's executed joints (``executed.npz``, the handoff's observed
+        ``q``) before it announces the motion done; the simulated world moves its own arm instead.
+        """
+        if not isinstance(self._mirror, ObservedArm) or self._runner is None:
+            return
+        from novaplan_core.atomic import TornArtifact, load_npz
+
+        try:
+            q_log = np.asarray(load_npz(self._runner.log.step_dir(step) / "executed.npz")["q"])
+        except (OSError, KeyError, ValueError, TornArtifact):  # the next observation poses it all the same
+            log.warning("step %d: no executed joints to pose the observed arm", step)
+            return
+        if q_log.ndim == 2 and q_log.shape[0] > 0:
+            self._mirror.update(q_log[-1])
 
     def _show_motion(self, data: dict) -> None:
         motion = self._panels.get("approve_motion")
