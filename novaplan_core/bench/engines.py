@@ -152,7 +152,8 @@ def run_episode_payload(task_name: str, seed: int, cfg: NovaPlanConfig) -> dict:
     """Run one episode in a temporary directory; its result and run directory as plain data.
 
     Returns:
-        ``{"episode_id": str, "result": EpisodeResult.to_json(), "files": {posix relative path: bytes}}``.
+        ``{"episode_id": str, "result": EpisodeResult.to_json() and ``cpu_s`` (the worker process's CPU
+        time over the episode, all threads, seconds), "files": {posix relative path: bytes}}``.
     """
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.tasks import make_task, make_world
@@ -162,12 +163,14 @@ def run_episode_payload(task_name: str, seed: int, cfg: NovaPlanConfig) -> dict:
     world = make_world(task, seed)
     with tempfile.TemporaryDirectory(prefix="novaplan_episode_") as tmp:
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=Path(tmp), seed=seed)
+        cpu0 = time.process_time()
         res = runner.run()
+        cpu_s = time.process_time() - cpu0
         runner.log.close()
         run_dir = runner.log.dir
         files = {p.relative_to(run_dir).as_posix(): p.read_bytes()
                  for p in sorted(run_dir.rglob("*")) if p.is_file()}
-    return {"episode_id": runner.episode_id, "result": res.to_json(), "files": files}
+    return {"episode_id": runner.episode_id, "result": {**res.to_json(), "cpu_s": round(cpu_s, 2)}, "files": files}
 
 
 def gather_run_dir(payload: Any, runs_root: Path) -> dict:

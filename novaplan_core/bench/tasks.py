@@ -10,6 +10,7 @@ task into a PNG.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO
@@ -87,8 +88,9 @@ def run_tasks_benchmark(
     ``engine`` ``local`` runs the episodes here one after another; ``ray`` runs them as Ray tasks
     (``bench.engines``: ``workers`` CPUs of a local instance, or the cluster at ``address``) with a
     progress bar on ``stream`` (stderr). Per seed the results are the same either way. Besides the
-    per-task summary the JSON lists every episode (``episodes``, in the suite's order) and the
-    engine with the episodes a failed worker made it retry or lose (``engine``).
+    per-task summary the JSON lists every episode (``episodes``, in the suite's order, with its CPU
+    time ``cpu_s`` beside its ``wall_s``) and the engine with the episodes a failed worker made it
+    retry or lose (``engine``).
     """
     from novaplan_core.sim.tasks import TASKS, make_task
 
@@ -143,8 +145,10 @@ def _run_local(specs: Sequence[EpisodeSpec], trials: int, cfg: NovaPlanConfig, r
 
         runner = EpisodeRunner(world, task, AutoSupervisor(), cfg, runs_root=runs_root, seed=spec.seed,
                                progress=step_progress)
+        cpu0 = time.process_time()
         res = runner.run()
-        outcomes.append(EpisodeOutcome(spec, res.to_json(), attempts=1))
+        cpu_s = round(time.process_time() - cpu0, 2)  # this process's CPU time, all threads, seconds
+        outcomes.append(EpisodeOutcome(spec, {**res.to_json(), "cpu_s": cpu_s}, attempts=1))
         say(f"{name}: trial {k + 1}: {'success' if res.success else 'failure'}, "
             f"{res.steps_completed}/{res.steps_total} steps"
             + (f" ({res.error})" if res.error else ""))
