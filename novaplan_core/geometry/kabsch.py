@@ -146,8 +146,15 @@ def ransac_kabsch(
     # Score every hypothesis on one random subset (all hypotheses at once), then
     # re-select the winner's inliers on all points.
     sub = rng.choice(n, size=min(n, _SCORE_POINTS), replace=False)
-    moved = np.matmul(R, P[sub].T) + t[:, :, None]  # (B, 3, m)
-    res = np.sqrt(((moved - Q[sub].T[None]) ** 2).sum(axis=1))
+    # R P + t - Q for all hypotheses as three broadcast multiply-adds: numpy's batched matmul loops
+    # over 3x3 products, and one big BLAS product would start OpenBLAS threads (they thrash on 2 cores)
+    Ps, Qs = P[sub].T, Q[sub].T  # (3, m)
+    moved = R[:, :, 0, None] * Ps[0] + t[:, :, None]  # (B, 3, m)
+    moved += R[:, :, 1, None] * Ps[1]
+    moved += R[:, :, 2, None] * Ps[2]
+    moved -= Qs[None]
+    np.square(moved, out=moved)
+    res = np.sqrt(moved.sum(axis=1))
     counts = (res < threshold_m).sum(axis=1)
     best = int(np.argmax(counts))
     inliers = np.linalg.norm(P @ R[best].T + t[best] - Q, axis=1) < threshold_m
