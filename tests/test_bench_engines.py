@@ -201,3 +201,31 @@ def test_ray_engine_matches_the_local_engine_per_seed(tmp_path):
     assert strip == {k: {f: v for f, v in t.items() if f != "wall_s_per_step"} for k, t in ray_["tasks"].items()}
     assert Path(ray_["figure"]).is_file()
     assert "2/2 episodes, 0 retried, 0 lost" in stderr.getvalue()
+
+
+@pytest.mark.slow
+def test_a_ray_worker_that_dies_is_retried_once_on_a_real_instance(tmp_path):
+    ray = pytest.importorskip("ray")
+    from novaplan_core.bench.engines import RayPool, loopback_only, start_ray
+    from novaplan_core.config import NovaPlanConfig
+
+    marker = tmp_path / "died_once"
+
+    def die_once_on_seed_1(task: str, seed: int, cfg: NovaPlanConfig) -> dict:
+        if seed == 1 and not marker.exists():
+            marker.write_text("x")
+            os._exit(1)  # the worker process dies: Ray reports a crashed worker, no exception of ours
+        return {"episode_id": f"ep_{task}_s{seed}", "result": {"success": True}, "files": {"a/b.txt": b"seed %d" % seed}}
+
+    with loopback_only():
+        ray_, n = start_ray(2, None)
+        try:
+            pool = RayPool(ray_, NovaPlanConfig())
+            pool.remote = ray.remote(die_once_on_seed_1).options(num_cpus=1, max_retries=0)
+            outs = schedule(SPECS[:3], pool, max_in_flight=n, on_done=lambda s, p: gather_run_dir(p, tmp_path))
+        finally:
+            ray_.shutdown()
+    assert [o.attempts for o in outs] == [1, 2, 1]
+    assert len(outs[1].errors) == 1 and "Worker" in outs[1].errors[0]  # e.g. WorkerCrashedError / ActorDiedError
+    assert all(o.result is not None for o in outs)
+    assert (tmp_path / "ep_open_drawer_s1" / "a" / "b.txt").read_bytes() == b"seed 1"

@@ -48,9 +48,17 @@ RETRIES = 1
 RAY_OBJECT_STORE_BYTES = 256 * 1024**2
 """Object store of the local Ray instance, bytes: an episode's run directory is a few MB."""
 
+WORKER_THREADS = 1
+"""Threads of the software renderer (Mesa llvmpipe) and of OpenCV in a Ray worker: a worker holds
+one CPU (``num_cpus=1``), and by default both would spread over every core, so N workers would
+oversubscribe N cores. Ray pins OpenMP to the task's CPUs itself."""
+
 RAY_MISSING = ("--engine ray needs Ray, which is not installed: pip install 'novaplan-console[ray]' "
                "(or pip install --require-hashes --no-deps -r requirements/ray.txt)")
 """The one line a missing Ray gives."""
+
+WAIT_POLL_S = 1.0
+"""Longest single wait for a finished Ray task, seconds (bounds how long Ctrl-C goes unheard)."""
 
 _EPISODE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,200}$")
 
@@ -148,6 +156,14 @@ def schedule(specs: Sequence[EpisodeSpec], pool: EpisodePool, *, max_in_flight: 
     return [o for o in outcomes if o is not None]
 
 
+def pin_worker_threads(threads: int = WORKER_THREADS) -> None:
+    """Keep this worker's renderer and OpenCV to ``threads`` threads (before its first GL context)."""
+    import cv2
+
+    os.environ["LP_NUM_THREADS"] = str(threads)  # llvmpipe reads it when the driver loads
+    cv2.setNumThreads(threads)
+
+
 def run_episode_payload(task_name: str, seed: int, cfg: NovaPlanConfig) -> dict:
     """Run one episode in a temporary directory; its result and run directory as plain data.
 
@@ -155,6 +171,7 @@ def run_episode_payload(task_name: str, seed: int, cfg: NovaPlanConfig) -> dict:
         ``{"episode_id": str, "result": EpisodeResult.to_json() and ``cpu_s`` (the worker process's CPU
         time over the episode, all threads, seconds), "files": {posix relative path: bytes}}``.
     """
+    pin_worker_threads()
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.sim.tasks import make_task, make_world
     from novaplan_core.supervisor import AutoSupervisor
@@ -267,7 +284,9 @@ class RayPool:
         return self.remote.remote(spec.task, spec.seed, self.cfg_ref)
 
     def wait_any(self, tickets: Sequence[Hashable]) -> tuple[Hashable, dict | BaseException]:
-        ready, _ = self.ray.wait(list(tickets), num_returns=1)
+        ready: list = []
+        while not ready:  # short waits: Ctrl-C reaches Python between them
+            ready, _ = self.ray.wait(list(tickets), num_returns=1, timeout=WAIT_POLL_S)
         ref = ready[0]
         try:
             return ref, self.ray.get(ref)
