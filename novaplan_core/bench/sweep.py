@@ -36,6 +36,8 @@ FACTORS: dict[str, Sequence[Any]] = {
 """The values each factor takes, the default among them."""
 STAGES = ("depth_calibration", "segmentation", "object_flow", "grasp_choice", "ground_path", "trajectory")
 """Timed stages, in the order they run; ``total`` is their sum."""
+STEEP_MIN_SHARE = 0.05
+"""A stage below this share of the default point's total is never named the steepest-growing."""
 
 
 def _label(factor: str, value: Any) -> str:
@@ -144,7 +146,8 @@ def growth(points: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict]:
 
     Returns:
         {factor: {"factor_growth": largest / default in the factor's own measure, "stage_growth": {stage: ratio},
-        "worst_stage": the stage whose ratio is largest}}.
+        "seconds_added": {stage: s}, "worst_stage": the stage adding the most seconds, "steepest_stage": the
+        largest ratio among stages taking >= STEEP_MIN_SHARE of the default's total}}.
     """
     out: dict[str, dict] = {}
     for factor, values in FACTORS.items():
@@ -153,10 +156,15 @@ def growth(points: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict]:
         top_label = _label(factor, top)
         base, high = points[factor][base_label], points[factor][top_label]
         stages = {s: round(high[s] / base[s], 2) if base[s] > 0 else None for s in (*STAGES, "total")}
-        worst = max((s for s in STAGES if stages[s] is not None), key=lambda s: stages[s] or 0.0)
+        added = {s: round(high[s] - base[s], 4) for s in (*STAGES, "total")}
+        worst = max(STAGES, key=lambda s: added[s])
+        # the steepest among stages that matter: a 3 ms stage growing 7x costs nothing
+        big = [s for s in STAGES if stages[s] is not None and base[s] >= STEEP_MIN_SHARE * base["total"]]
+        steepest = max(big, key=lambda s: stages[s] or 0.0) if big else worst
         out[factor] = {"from": base_label, "to": top_label,
                        "factor_growth": round(_size(factor, top) / _size(factor, DEFAULT_POINT[factor]), 2),
-                       "stage_growth": stages, "worst_stage": worst}
+                       "stage_growth": stages, "seconds_added": added, "worst_stage": worst,
+                       "steepest_stage": steepest}
     return out
 
 
@@ -182,9 +190,10 @@ def draw_sweep(points: dict[str, dict[str, dict[str, float]]], path: Path, title
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("seconds (median)")
-    axes[-1].legend(fontsize=8, loc="upper left")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp)

@@ -22,6 +22,8 @@ from novaplan_core.errors import ConfigError
 
 MARKER = re.compile(r"(<!-- bench:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /bench:(?P=name) -->)", re.S)
 """A generated section: its opening marker line, the generated text, its closing marker."""
+DOCS_BENCH = "docs/bench"
+"""Where the repository keeps the benchmark JSONs (the tables name their source by this path)."""
 
 
 def fmt_s(seconds: float | None) -> str:
@@ -37,6 +39,13 @@ def fmt_s(seconds: float | None) -> str:
     return f"{seconds:.1f} s"
 
 
+def fmt_ratio(x: float | None) -> str:
+    """A same-run ratio: whole numbers from 10, else two decimals."""
+    if x is None:
+        return "n/a"
+    return f"{x:.0f}×" if x >= 10 else f"{x:.2f}×"
+
+
 def machine_line(data: dict, source: str) -> str:
     """The sentence under a table saying where and how it was measured."""
     m = data.get("machine") or {}
@@ -45,8 +54,10 @@ def machine_line(data: dict, source: str) -> str:
     load = m.get("load_average")
     under = " — measured under load, so absolute times are inflated" if m.get("under_load") else ""
     load_txt = f", load average {load[0]:.2f} at the start" if load else ""
+    code = data.get("code") or {}
+    head = f", code at {code['head']}" if code.get("head") else ""
     return (f"(`{source}`: {m.get('cpu_model')}, {m.get('logical_cores')} logical cores, Python {m.get('python')}"
-            f"{load_txt}{under}.)")
+            f"{load_txt}{head}{under}.)")
 
 
 def core_table(data: dict, source: str) -> str:
@@ -63,11 +74,11 @@ def core_table(data: dict, source: str) -> str:
     rows = [
         ("stage", "median", "reference"),
         (f"depth calibration ({fit.get('pixels', 0) / 1e3:.0f}k pixels)", fmt_s(med["depth_calibration"]),
-         f"scikit-learn RANSACRegressor, all {fit.get('sklearn', {}).get('trials')} trials: {fmt_s(ref.get('sklearn_ransac'))} (≈ {ransac}× slower), {same}"),
+         f"scikit-learn RANSACRegressor, all {fit.get('sklearn', {}).get('trials')} trials: {fmt_s(ref.get('sklearn_ransac'))} (≈ {fmt_ratio(ransac)} slower), {same}"),
         ("segmentation (palette masks)", fmt_s(med["segmentation"]), ""),
         (f"object flow ({data.get('frames')} frames)", fmt_s(med["object_flow"]), ""),
         ("Kabsch on all frame pairs", fmt_s(med["kabsch_per_frame_pairs"]),
-         f"per-frame `Rotation.align_vectors`: {fmt_s(ref.get('scipy_align_vectors'))} ({kabsch}×)"),
+         f"per-frame `Rotation.align_vectors`: {fmt_s(ref.get('scipy_align_vectors'))} ({fmt_ratio(kabsch)})"),
         (f"grasp proposal, {grasp.get('candidates')} candidates", fmt_s(med["grasp_proposal"]), ""),
         (f"grasp selection, {grasp.get('candidates')} × {grasp.get('scene_points', 0) / 1e3:.0f}k points",
          fmt_s(med["grasp_selection"]), f"target ≤ {targets.get('grasp_selection_s')} s"),
@@ -96,7 +107,7 @@ def step_table(data: dict, source: str) -> str:
     rows.append((f"render floor: {data['rollouts']} × {data['frames']} frames at {data['image'][0]}×{data['image'][1]}, "
                  "nothing else", fmt_s(data["render_floor_s"]), ""))
     target = data.get("target", {}).get("total_over_render_floor")
-    rows.append(("total / render floor", f"{data['total_over_render_floor']}×", f"target ≤ {target}×"))
+    rows.append(("total / render floor", fmt_ratio(data["total_over_render_floor"]), f"target ≤ {target}×"))
     return (_table(rows) + "\n" + f"Medians over {data['repeats']} repeats. " + machine_line(data, source) + "\n")
 
 
@@ -108,13 +119,26 @@ def sweep_table(data: dict, source: str) -> str:
         for label, point in points.items():
             med = point["median_s"]
             rows.append((factor, label, fmt_s(med["total"]), *(fmt_s(med[s]) for s in stages)))
-    grown = [("factor", "from → to", "factor grows", "total grows", "worst stage (grows)")]
+    grown = [("factor", "from → to", "factor grows", "total grows", "adds most (seconds, growth)",
+              "steepest stage ≥ 5 % of total")]
     for factor, g in data["growth"].items():
-        worst = g["worst_stage"]
+        worst, steep = g["worst_stage"], g["steepest_stage"]
         grown.append((factor, f"{g['from']} → {g['to']}", f"{g['factor_growth']}×", f"{g['stage_growth']['total']}×",
-                      f"{worst} ({g['stage_growth'][worst]}×)"))
+                      f"{worst} (+{fmt_s(g['seconds_added'][worst])}, {g['stage_growth'][worst]}×)",
+                      f"{steep} ({g['stage_growth'][steep]}×)"))
     return (_table(rows) + "\n" + _table(grown) + "\n"
             + f"Medians over {data['repeats']} passes; plot: `{data.get('figure')}`. " + machine_line(data, source) + "\n")
+
+
+def world_table(data: dict, source: str) -> str:
+    """``bench world``: simulated video generation time at both sizes (the precision is in its own prose)."""
+    targets = data.get("targets", {})
+    rows = [("simulated video model, default failure mix", "median", "target")]
+    for w, h in ((320, 240), (640, 480)):
+        key = f"rollouts_8x41_{w}x{h}_s"
+        rows.append((f"{data.get('rollouts_per_group', 8)} rollouts × {data.get('frames', 41)} frames at {w}×{h}",
+                     fmt_s(data[key]), f"≤ {targets.get(key)} s" if key in targets else ""))
+    return (_table(rows) + "\n" + f"Medians over {data['repeats']} repeats. " + machine_line(data, source) + "\n")
 
 
 @dataclass(frozen=True)
@@ -142,7 +166,7 @@ def _table(rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def generate(readme: str, bench_dir: Path, repo_root: Path) -> tuple[str, list[str]]:
+def generate(readme: str, bench_dir: Path) -> tuple[str, list[str]]:
     """(the README with every known marked section regenerated, the names of sections that changed).
 
     Raises:
@@ -160,11 +184,7 @@ def generate(readme: str, bench_dir: Path, repo_root: Path) -> tuple[str, list[s
             data = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise ConfigError(f"README section {name!r} needs {path}: {exc}") from exc
-        try:
-            source = str(path.resolve().relative_to(repo_root.resolve()))
-        except ValueError:
-            source = str(path)
-        body = sec.render(data, source)
+        body = sec.render(data, f"{DOCS_BENCH}/{sec.json_name}")  # named where the repository keeps it
         if body != m.group("body"):
             changed.append(name)
         return m.group(1) + body + m.group(4)
@@ -179,7 +199,7 @@ def rewrite_readme(readme_path: Path, bench_dir: Path, *, check: bool = False) -
         The names of the sections that differ(ed) from what the JSONs generate.
     """
     text = readme_path.read_text(encoding="utf-8")
-    new, changed = generate(text, bench_dir, readme_path.parent)
+    new, changed = generate(text, bench_dir)
     if changed and not check:
         fd, tmp = tempfile.mkstemp(dir=readme_path.parent, prefix=".README.", suffix=".tmp")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
