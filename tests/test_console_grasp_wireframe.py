@@ -118,6 +118,10 @@ def test_top_k_wireframes_in_one_primitive_and_the_panel_text_follows_a_click(se
     assert view.selected == choice.best
     view.set_top_k(10)
     assert view.drawn()["kept"] == 10 and np.asarray(view._kept.points).shape == (40, 2, 3)
+    indices, centres = view.knobs()  # the click targets: one knob per drawn wireframe, at its palm
+    np.testing.assert_array_equal(indices, view._kept_index)
+    assert view._knobs is not None
+    np.testing.assert_allclose(centres, np.asarray(view._knobs.batched_positions, np.float64), atol=1e-3)
     view.set_show_filtered(True)
     assert view._filtered.visible
 

@@ -226,11 +226,18 @@ class GraspView:
         self._kept = self._server.scene.add_line_segments(
             "/grasps/kept", wireframes_world(Ts, self._wire), colors=np.ascontiguousarray(seg_colors),
             thickness=WIRE_THICKNESS_M)
-        palm = Ts[:, :3, :3] @ np.array([0.0, 0.0, _BASE_PALM_Z]) + Ts[:, :3, 3]
+        palm = _palm_centres(Ts)
         self._knobs = self._server.scene.add_batched_meshes_simple(
             "/grasps/knobs", *_sphere(KNOB_RADIUS_M), np.tile([1.0, 0, 0, 0], (kept.size, 1)).astype(np.float32),
             palm.astype(np.float32), batched_colors=colors, cast_shadow=False, receive_shadow=False, lod="off")
         self._knobs.on_click(self._clicked)
+
+    def knobs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The click targets: (K,) candidate index and (K, 3) knob centre of each kept wireframe drawn.
+
+        Knob centres are the palms' centres, world frame, metres (best candidate first).
+        """
+        return self._kept_index.copy(), _palm_centres(self._Ts[self._kept_index]).astype(np.float64)
 
     def select(self, index: int | None, *, fallback: np.ndarray | None = None) -> None:
         """Draw candidate ``index`` as the selected one (or the pose ``fallback`` (4, 4) when index is None)."""
@@ -318,6 +325,12 @@ class GraspView:
         for handle in self._ghost:
             handle.remove()
         self._ghost = []
+
+
+def _palm_centres(Ts_world_tcp: np.ndarray) -> np.ndarray:
+    """(G, 3) centre of each gripper's palm (where its knob sits) for (G, 4, 4) TCP poses, world frame, metres."""
+    Ts = np.asarray(Ts_world_tcp, dtype=np.float64).reshape(-1, 4, 4)
+    return Ts[:, :3, :3] @ np.array([0.0, 0.0, _BASE_PALM_Z]) + Ts[:, :3, 3]
 
 
 def _sphere(radius_m: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
