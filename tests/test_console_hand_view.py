@@ -30,6 +30,7 @@ def test_three_layers_in_the_world_frame_follow_the_slider_and_clear(server) -> 
     view = HandView(server)
     frames = view.show(hand, track, T_world_cam, step=2)
     assert frames and view.frame == frames[0] and view.folder.visible
+    assert int(view.slider.value) == frames[0]  # the slider's field shows the frame drawn
     assert set(view._handles) == {"raw", "scaled", "calibrated"}
     t = frames[len(frames) // 2]
     view.slider.value = t  # type: ignore[misc]  # viser's setter

@@ -89,6 +89,7 @@ class HandView:
         self._step = step
         if frames:
             self.slider.min, self.slider.max = frames[0], max(frames[-1], frames[0] + 1)
+            self.slider.value = frames[0]  # type: ignore[misc]  # viser's setter; the field shows the frame drawn
             self.folder.visible = True
             self.show_frame(frames[0])
         return frames
