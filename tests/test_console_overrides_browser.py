@@ -2,19 +2,28 @@
 
 One block-stacking step in the console (physics unpaced) driven through headless
 Chromium: the controlling page takes control with the console's token, edits the
-proposal's action text, forces hand flow, picks the second-best grasp, executes the
-motion and marks the verification a failure. The effect is checked in the run
-directory's ``events.jsonl``, which the loop writes, not on the page.
+proposal's action text, forces hand flow, picks a grasp other than the proposed one by
+clicking its wireframe's knob in the 3D view, executes the motion and marks the verification
+a failure. The effect is checked in the run directory's ``events.jsonl``, which the loop
+writes, not on the page. On the way, the page shows what the step is: the clicked grasp
+highlighted with the panel's "Selected" line on it, the calibrated hand (raw, scaled,
+calibrated meshes and the calibration line) on the forced hand-flow step, drawn in the canvas,
+at verification the camera cloud of the post-motion observation, and at step 2's observation
+none of step 1's overlays and texts. Screenshots of the grasp pick and the hand view go to
+``$NOVAPLAN_SCREENSHOTS`` when set.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import socket
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
@@ -27,6 +36,12 @@ STEP_KINDS = {"review_proposal", "choose_rollout", "choose_flow", "choose_grasp"
               "confirm_verification"}
 """The decisions of one step, in the loop's order (recovery comes with the next step)."""
 EDIT_SUFFIX = " Operator edit: keep the blue block level."
+AIM_DISTANCE_M = 0.2
+"""How far from a grasp knob the page's camera is put to click it, metres (the 5 mm knob spans ~20 px)."""
+HAND_DISTANCE_M = 0.45
+"""How far from the calibrated hand's centre the page's camera is put to look at it, metres."""
+CLEARANCE_M = 0.015
+"""Least distance from another knob to the line of sight to the clicked one, metres."""
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -97,8 +112,209 @@ def _click(page, app, name: str) -> None:
     button.click(timeout=UI_CEILING_MS)
 
 
+class _Camera:
+    """The controlling page's 3D camera: aimed from the server, with the page's own reports of it."""
+
+    def __init__(self, app):
+        self.client = next(c for c in app.server.get_clients().values() if c.client_id == app.control.controller_id)
+        self.reports: list[np.ndarray] = []
+        self.client.camera.on_update(lambda cam: self.reports.append(np.array(cam.position, np.float64)))
+
+    def aim(self, app, page, target: np.ndarray, direction: np.ndarray, distance_m: float) -> None:
+        """Look at ``target`` (3,) from ``distance_m`` along ``direction``, world frame; return once the page
+        reports that pose (it has then also taken every scene message sent before) and has drawn it.
+
+        Software WebGL on a busy machine draws a frame in a second or more; a click before the view is
+        drawn at the new pose is cast from the old one, so the canvas must have changed and settled.
+        """
+        before = _canvas_rgb(page)
+        position = np.asarray(target, np.float64) + distance_m * direction / np.linalg.norm(direction)
+        seen = len(self.reports)
+        self.client.camera.position = position
+        self.client.camera.look_at = np.asarray(target, np.float64)
+        _wait(lambda: any(np.allclose(p, position, atol=1e-3) for p in self.reports[seen:]),
+              "the page to report the camera aimed", app)
+        last = [before]
+
+        def drawn_and_settled() -> bool:
+            now = _canvas_rgb(page)
+            settled = np.array_equal(now, last[0]) and not np.array_equal(now, before)
+            last[0] = now
+            return settled
+
+        _wait(drawn_and_settled, "the page to draw the aimed view", app)
+
+    def screen_point(self, page, p_world: np.ndarray) -> tuple[float, float]:
+        """Page coordinates (CSS px) where the page's 3D view shows world point ``p_world`` (3,)."""
+        import viser.transforms as vtf
+
+        cam = self.client.camera
+        R = vtf.SO3(np.asarray(cam.wxyz)).as_matrix()  # OpenCV camera frame -> world
+        p_cam = R.T @ (np.asarray(p_world, np.float64) - np.asarray(cam.position))
+        box = _canvas_box(page)
+        f = 0.5 * box["height"] / np.tan(0.5 * float(cam.fov))
+        return (float(box["x"] + 0.5 * box["width"] + f * p_cam[0] / p_cam[2]),
+                float(box["y"] + 0.5 * box["height"] + f * p_cam[1] / p_cam[2]))
+
+
+def _canvas_box(page) -> dict:
+    canvases = page.locator("canvas")
+    boxes = [canvases.nth(i).bounding_box() for i in range(canvases.count())]
+    return max((b for b in boxes if b), key=lambda b: b["width"] * b["height"])
+
+
+def _canvas_rgb(page) -> np.ndarray:
+    """(H, W, 3) uint8 screenshot of the page's 3D view."""
+    from PIL import Image
+
+    box = _canvas_box(page)
+    png = page.screenshot(clip={k: box[k] for k in ("x", "y", "width", "height")})
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def _shot(page, name: str) -> None:
+    out = os.environ.get("NOVAPLAN_SCREENSHOTS")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(out) / name))
+
+
+def _clear_knob(indices: np.ndarray, centres: np.ndarray, selected: int | None,
+                blocks: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """A kept candidate other than ``selected`` whose knob no other knob nor block hides from some direction.
+
+    Args:
+        indices, centres: ``GraspView.knobs()``.
+        blocks: (M, 3) block centres, world frame, metres (each taken as a 4.5 cm ball).
+
+    Returns (candidate index, knob centre (3,), unit view direction from the knob towards the camera (3,)).
+    """
+    directions = [np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])
+                  for e in np.radians([60.0, 40.0, 80.0]) for a in np.radians(np.arange(-90.0, 271.0, 45.0))]
+    far_from_selected = [k for k in range(len(indices)) if selected is None or indices[k] != selected]
+    for k in far_from_selected:
+        for d in directions:
+            others = np.delete(centres, k, axis=0) - centres[k]
+            along = others @ d
+            off_line = np.linalg.norm(others - along[:, None] * d, axis=1)
+            to_blocks = blocks - centres[k]
+            b_along = np.clip(to_blocks @ d, 0.0, AIM_DISTANCE_M)
+            b_off = np.linalg.norm(to_blocks - b_along[:, None] * d, axis=1)
+            if (np.all((along <= 0.0) | (along >= AIM_DISTANCE_M) | (off_line > CLEARANCE_M))
+                    and np.all(b_off > 0.045)):
+                return int(indices[k]), centres[k], d
+    pytest.fail(f"no kept grasp knob of {len(indices)} can be seen unhidden")
+
+
+def _pick_grasp_by_clicking_it(page, app, camera: _Camera) -> int:
+    """Click a kept grasp's knob in the 3D view; the highlight and the panel's text follow. Returns its index."""
+    from app.console.grasp_view import SELECTED_MAGENTA, SELECTED_THICKNESS_M, WIRE_THICKNESS_M, wireframes_world
+
+    view: Any = app._grasp_view
+    panel: Any = app.panels["choose_grasp"]
+    _wait(lambda: view.drawn()["kept"] >= 2 and panel._chosen is not None, "the kept grasps drawn", app)
+    proposed = view.selected
+    indices, centres = view.knobs()
+    blocks = np.array([app.world.block_pose(n)[0] for n in app.world.scene.info.block_names])
+    index, centre, direction = _clear_knob(indices, centres, proposed, blocks)
+    camera.aim(app, page, centre, direction, AIM_DISTANCE_M)
+    _wait(lambda: page.get_by_role("button", name="Pick grasp").is_enabled(), "the pick button", app)
+    x, y = camera.screen_point(page, centre)
+    page.mouse.move(x, y)
+    page.mouse.click(x, y)
+    _wait(lambda: int(panel.index.value) == index, f"grasp {index} selected by the click at ({x:.0f}, {y:.0f})", app)
+    # the page's panel says what Use grasp sends: the clicked candidate
+    page.get_by_text(f"index {index}, score", exact=False).first.wait_for(timeout=UI_CEILING_MS)
+    assert "Use grasp sends" in panel.info.content and f"index {index}, score" in panel.info.content
+    page.get_by_role("button", name=f"Use grasp {index}").wait_for(timeout=UI_CEILING_MS)
+    # the highlight moved to it: the thick magenta wireframe at the clicked candidate's pose
+    chosen = view._chosen
+    assert view.selected == index and index != proposed and chosen is not None
+    assert chosen.thickness == SELECTED_THICKNESS_M > WIRE_THICKNESS_M
+    assert tuple(np.asarray(chosen.colors).reshape(-1, 3)[0]) == SELECTED_MAGENTA
+    np.testing.assert_allclose(np.asarray(chosen.points, np.float64),
+                               wireframes_world(view.candidate_pose(index), view._wire), atol=1e-3)
+
+    def magenta_at_the_knob() -> int:  # the highlight's stem and palm bar pass through the knob (page centre)
+        rgb = _canvas_rgb(page).astype(np.int64)
+        h, w = rgb.shape[:2]
+        win = rgb[h // 2 - 40:h // 2 + 40, w // 2 - 40:w // 2 + 40]
+        return int(np.count_nonzero((win[..., 0] > 150) & (win[..., 2] > 150) & (win[..., 1] < 90)))
+
+    _wait(lambda: magenta_at_the_knob() >= 30, "the magenta highlight drawn at the clicked knob", app)
+    _shot(page, "grasp_clicked.png")
+    return index
+
+
+def _check_hand_view(page, app, camera: _Camera) -> None:
+    """The forced hand-flow step's calibrated hand: three named meshes, the calibration line, pixels."""
+    hand_view: Any = app._hand_view
+    _wait(lambda: hand_view.frame is not None and len(hand_view._handles) == 3, "the hand layers drawn", app)
+    handles = hand_view._handles
+    assert {h.name for h in handles.values()} == {"/hand/raw", "/hand/scaled", "/hand/calibrated"}
+    tree = app.server.scene._handle_from_node_name  # viser's scene tree, by node name
+    assert all(tree.get(h.name) is h for h in handles.values()), sorted(tree)
+    hand = hand_view._hand
+    scale = float(hand.s_start)
+    offset_cm = 100 * float(np.linalg.norm(hand.delta_t_start + hand.drift_weight(hand_view.frame) * hand.d_err))
+    assert np.isfinite(scale) and scale > 0.0 and np.isfinite(offset_cm)
+    line = page.get_by_text("Calibration: scale factor", exact=False).first
+    line.wait_for(timeout=UI_CEILING_MS)
+    text = line.inner_text()
+    assert f"scale factor {scale:.2f}" in text and f"offset {offset_cm:.1f} cm" in text, text
+    raw, scaled = (np.ptp(np.asarray(handles[k].vertices, np.float64), axis=0).max() for k in ("raw", "scaled"))
+    assert abs(raw * scale - scaled) < 1e-3 * max(raw, 1e-6) + 1e-4, (raw, scaled, scale)  # scaled = s_start x raw
+
+    verts = np.asarray(handles["calibrated"].vertices, np.float64)
+    centre = verts.mean(axis=0)
+    camera.aim(app, page, centre, np.array([0.6, -0.3, 0.75]), HAND_DISTANCE_M)
+    corners = np.array([camera.screen_point(page, v) for v in verts])
+    box = _canvas_box(page)
+    u0, v0 = np.floor(corners.min(axis=0) - [box["x"], box["y"]]).astype(int)
+    u1, v1 = np.ceil(corners.max(axis=0) - [box["x"], box["y"]]).astype(int)
+    shown = _canvas_rgb(page)
+    for h in handles.values():
+        h.visible = False
+
+    def changed_by_hiding() -> int:
+        now = _canvas_rgb(page)
+        diff = np.abs(now.astype(np.int64) - shown.astype(np.int64)).max(axis=2)[max(v0, 0):v1, max(u0, 0):u1]
+        return int(np.count_nonzero(diff > 40))
+
+    _wait(lambda: changed_by_hiding() >= 200, "the canvas to change where the hand was once its layers are hidden",
+          app)
+    for h in handles.values():
+        h.visible = True
+    _wait(lambda: changed_by_hiding() < 200, "the hand layers drawn again", app)
+    page.get_by_text("Hand flow, step", exact=False).first.scroll_into_view_if_needed(timeout=UI_CEILING_MS)
+    _shot(page, "hand_view.png")
+
+
+def _check_step_1_cleared_at_step_2(page, app) -> None:
+    """Step 2's observation clears step 1's path, grasp, hand, grid, flow, safety line and verdict."""
+    verification: Any = app.panels["confirm_verification"]
+    _wait(lambda: verification._step == 2, "step 2's observation on the page's panels", app)
+    page.get_by_text("No rollouts for step 2 yet", exact=False).first.wait_for(timeout=UI_CEILING_MS)
+    scene: Any = app._scene
+    tree = app.server.scene._handle_from_node_name
+    gone = ["/grounding/tcp_path", "/grounding/tcp_axes", "/grasps/chosen", "/grasps/kept", "/hand/raw",
+            "/hand/scaled", "/hand/calibrated"]
+    assert [n for n in gone if n in tree] == [], "step 1's 3D overlays are still drawn at step 2"
+    assert scene._path is None and app._grasp_view.selected is None
+    assert not app._hand_view.folder.visible and app._hand_view.frame is None
+    assert not app.panels["approve_motion"].safety.visible, "step 1's safety line is still shown"
+    assert verification.verdict.content == "_No verification yet._" and not verification.images.visible
+    assert app.panels["choose_flow"].info.content == "_No flow choice yet._"
+    assert app.panels["choose_grasp"].info.content == "_No grasp choice yet._"
+    assert not scene.cloud_stale
+
+
 def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
-    """Edit the proposal, force hand flow, pick the 2nd-best grasp, execute, mark failure; all logged."""
+    """Edit the proposal, force hand flow, click a grasp in 3D, execute, mark failure; all logged.
+
+    The 3D view is checked at each stage: the clicked grasp highlighted, the calibrated hand, the
+    post-motion cloud at verification, and step 1's state cleared at step 2's observation.
+    """
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing")
     from playwright.sync_api import sync_playwright
@@ -107,12 +323,14 @@ def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
     app = _console(tmp_path)
     done: list[str] = []
     edited_action = picked = None
+    blue_before = np.full(3, np.nan)  # the blue block before the motion, world frame, metres
     with sync_playwright() as pw:
         browsers: list = []
         try:
             app.start()
             page = _open(pw, app, browsers)
             _take_control(page, app)
+            camera = _Camera(app)
             while "confirm_verification" not in done:
                 request = _wait(lambda: _pending(app, STEP_KINDS), f"the next decision after {done}", app,
                                 ceiling_s=STAGE_CEILING_S)
@@ -132,20 +350,28 @@ def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
                 elif kind == "choose_grasp":
                     top = request.payload["top"]
                     if len(top) < 2:
-                        pytest.fail(f"only {len(top)} grasp candidate(s) passed the filters; cannot pick the 2nd")
-                    picked = int(top[1]["index"])
-                    _wait(page.get_by_role("button", name="Pick grasp").is_enabled, "the pick button", app)
-                    _fill(page, "Grasp index", str(picked))
-                    panel = app.panels["choose_grasp"]
-                    _wait(lambda p=panel, k=picked: int(p.index.value) == k, "the grasp index on the server", app)
+                        pytest.fail(f"only {len(top)} grasp candidate(s) passed the filters; cannot pick another")
+                    picked = _pick_grasp_by_clicking_it(page, app, camera)
                     _click(page, app, "Pick grasp")
                 elif kind == "approve_motion":
+                    _check_hand_view(page, app, camera)
+                    blue_before = app.world.block_pose("block_blue")[0]
                     _click(page, app, "Execute motion")
                 elif kind == "confirm_verification":
                     # The start/current/target strip is shown (the UI thread draws it just before it
                     # enables the buttons) before the verdict is overridden.
                     panel = app.panels["confirm_verification"]
                     _wait(lambda p=panel: p.images.visible, "the start/current/target strip", app)
+                    # the 3D cloud is the post-motion observation's, not the greyed pre-motion one
+                    scene: Any = app._scene
+                    _wait(lambda s=scene: not s.cloud_stale, "the post-motion camera cloud", app)
+                    assert scene._stale_label is None
+                    blue_after = app.world.block_pose("block_blue")[0]
+                    if np.linalg.norm(blue_after[:2] - blue_before[:2]) > 0.04:  # the block left its place
+                        pts = np.asarray(scene._cloud.points, np.float64)
+                        on_old_top = (np.all(np.abs(pts[:, :2] - blue_before[:2]) < 0.02, axis=1)
+                                      & (np.abs(pts[:, 2] - blue_before[2] - 0.025) < 0.01))
+                        assert not on_old_top.any(), "the cloud still has the block where it stood before"
                     _click(page, app, "Mark failure")
                 _wait(lambda r=request: app.session.pending is not r, f"the {kind} answer to be taken", app)
                 done.append(kind)
@@ -155,6 +381,7 @@ def test_operator_overrides_every_decision_of_a_step(tmp_path: Path) -> None:
                            for e in _events(app))
 
             _wait(verdict_logged, "the verification decision in events.jsonl", app)
+            _check_step_1_cleared_at_step_2(page, app)
             events = _events(app)
         finally:
             for browser in browsers:
