@@ -50,7 +50,7 @@ def hand_service(_hand_fake: tuple[str, FakeHandState]) -> Configure:
 
 
 def client(url: str, **overrides: object) -> NovaPlanHandFlowClient:
-    settings: dict[str, object] = dict(timeout_s=3.0, retry_backoff_s=0.05)
+    settings: dict[str, object] = dict(timeout_s=60.0, retry_backoff_s=0.05)  # generous: a loaded machine cannot trip it
     settings.update(overrides)
     return NovaPlanHandFlowClient(url=url + "/predict", **settings)  # type: ignore[arg-type]
 

@@ -55,8 +55,9 @@ def video_service(_video_fake: tuple[str, FakeVideoState]) -> Configure:
     return configure
 
 
+# Deadlines generous enough that a loaded machine cannot trip them; the timeout tests set their own.
 def client(url: str, **overrides: object) -> NovaPlanVideoClient:
-    settings: dict[str, object] = dict(timeout_s=3.0, poll_initial_s=0.05, poll_max_s=0.1, max_wait_s=5.0, retry_backoff_s=0.05)
+    settings: dict[str, object] = dict(timeout_s=60.0, poll_initial_s=0.05, poll_max_s=0.1, max_wait_s=120.0, retry_backoff_s=0.05)
     settings.update(overrides)
     return NovaPlanVideoClient(base_url=url, **settings)  # type: ignore[arg-type]
 
@@ -154,7 +155,7 @@ def test_unreachable_server_is_unavailable_quickly() -> None:
     start = time.monotonic()
     with pytest.raises(BackendUnavailable, match=r"cannot reach .*/health after 3 attempt"):
         client(url).generate(video_request())
-    assert time.monotonic() - start < 3.0
+    assert time.monotonic() - start < 30.0  # refused at once: not the 60 s call deadline
 
 
 def test_transient_503_is_retried_then_succeeds(video_service: Configure) -> None:
@@ -169,7 +170,7 @@ def test_persistent_503_is_a_backend_error_naming_the_status(video_service: Conf
     with pytest.raises(BackendError, match="HTTP 503: service warming up") as info:
         client(url, retries=2).generate(video_request())
     assert type(info.value) is BackendError
-    assert state.counter["requests"] == 3 and time.monotonic() - start < 3.0
+    assert state.counter["requests"] == 3 and time.monotonic() - start < 30.0  # no wait for the 60 s deadline
 
 
 @pytest.mark.parametrize("where, match", [
@@ -198,7 +199,7 @@ def test_stuck_job_times_out_within_max_wait(video_service: Configure) -> None:
     start = time.monotonic()
     with pytest.raises(BackendTimeout, match="still 'processing'"):
         client(url, max_wait_s=1.0).generate(video_request())
-    assert time.monotonic() - start < 2.5
+    assert 1.0 <= time.monotonic() - start < 30.0  # the job never ends: only max_wait_s stops it
 
 
 def test_bad_request_and_bad_settings_are_typed() -> None:

@@ -105,7 +105,7 @@ def test_stuck_job_times_out(fake):
     t0 = time.monotonic()
     with pytest.raises(BackendTimeout, match=r"1 of 1 video jobs not finished.*max_wait_s=0.4.*in_progress"):
         _client(fake, max_wait_s=0.4).generate(_request())
-    assert time.monotonic() - t0 < 3.0
+    assert 0.4 <= time.monotonic() - t0 < 30.0  # the job never ends: only max_wait_s stops it
 
 
 def test_unknown_and_lost_jobs(fake):

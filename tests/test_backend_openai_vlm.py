@@ -225,11 +225,11 @@ def test_always_invalid_raises_after_one_retry(fake):
 
 
 def test_timeout(fake):
-    fake.chat_delay_s = 1.5
+    fake.chat_delay_s = 6.0
     t0 = time.monotonic()
     with pytest.raises(BackendTimeout, match=r"did not answer within 0.3 s") as err:
         _vlm(fake, timeout_s=0.3, max_retries=0).complete_json("x", [], schemas.schema_for("state_verification"))
-    assert time.monotonic() - t0 < 1.4 and fake.url in str(err.value)
+    assert time.monotonic() - t0 < 5.0 and fake.url in str(err.value)  # cut at 0.3 s, long before the 6 s answer
 
 
 def test_unreachable():

@@ -1,6 +1,5 @@
 """Grasp proposal and hand-guided selection on camera-visible block clouds."""
 
-import time
 
 import numpy as np
 import pytest
@@ -277,22 +276,21 @@ def test_grasp_set_validates_and_subsets():
         AntipodalGraspProposer().propose(np.zeros((5, 3)))
 
 
-def test_benchmark_inputs_and_timing():
+def test_benchmark_inputs_and_the_full_proposal():
+    """The benchmark's inputs, and the paper's 5000 grasps proposed and filtered on them (speed: `novaplan bench core`)."""
     obj, scene, contacts = benchmark_inputs(0)
     assert obj.shape == (2000, 3) and scene.shape == (20000, 3) and contacts.shape == (2, 3)
     assert np.all(np.linalg.norm(scene - CAMERA_POS, axis=1) > 0.3)
-    proposer = AntipodalGraspProposer()
-    t0 = time.perf_counter()
-    grasps = proposer.propose(obj, num_candidates=5000, rng=0)
-    t1 = time.perf_counter()
-    times = []
-    for _ in range(3):
-        s0 = time.perf_counter()
-        select_grasp(grasps, obj, scene, CFG, contact_points=contacts)
-        times.append(time.perf_counter() - s0)
-    print(f"propose 5000: {t1 - t0:.3f} s; select 5000 x 20k: median {np.median(times):.3f} s")
-    # Generous bounds for a loaded CI box; the benchmark target (select <= 0.2 s) is tracked by `novaplan bench core`.
-    assert t1 - t0 < 3.0 and np.median(times) < 1.0
+    grasps = AntipodalGraspProposer().propose(obj, num_candidates=5000, rng=0)
+    assert len(grasps) == 5000
+    selection = select_grasp(grasps, obj, scene, CFG, contact_points=contacts)
+    assert selection.num_candidates == 5000 and 0 < selection.num_kept < 5000
+    # The chosen one passed every filter and ranks first: its palm line within the paper's 5 cm of the contacts.
+    assert selection.removed_by[selection.best_index] is None
+    assert selection.scores[selection.best_index] == selection.scores.max() > 0
+    palm = palm_line_distances(grasps, contacts).max(axis=1)
+    assert palm[selection.best_index] <= CFG.contact_max_dist_m
+    assert all(palm[i] > CFG.contact_max_dist_m for i, why in enumerate(selection.removed_by) if why == "contact")
 
 
 def _u_part_top_cloud(step_m: float = 0.002) -> np.ndarray:
