@@ -9,4 +9,6 @@ ruff check novaplan_core app tests
 echo "[test] mypy" >&2
 mypy novaplan_core app tests
 echo "[test] pytest" >&2
-exec python -m pytest -q "$@"
+# Test files run in parallel (pytest-xdist), one worker per core up to 4; a file stays on one worker, so its
+# module fixtures are built once. NOVAPLAN_TEST_WORKERS=0 runs everything in this process.
+exec python -m pytest -q -n "${NOVAPLAN_TEST_WORKERS:-auto}" --maxprocesses 4 --dist loadfile --durations 15 "$@"
