@@ -23,3 +23,23 @@ def openai_fake_server():
     with running() as (fk, url):
         fk.url = url
         yield fk
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Longest files first: browser files, then slow ones, then the rest, each file kept whole and in order.
+
+    pytest-xdist (``--dist loadfile``) hands files to workers in this order; a long file left for the end
+    would run alone while the other workers idle.
+    """
+
+    def file_of(item: pytest.Item) -> str:
+        return item.nodeid.split("::", 1)[0]
+
+    rank: dict[str, int] = {}
+    first: dict[str, int] = {}
+    for i, item in enumerate(items):
+        f = file_of(item)
+        weight = 2 if item.get_closest_marker("browser") else 1 if item.get_closest_marker("slow") else 0
+        rank[f] = max(rank.get(f, 0), weight)
+        first.setdefault(f, i)
+    items.sort(key=lambda item: (-rank[file_of(item)], first[file_of(item)]))

@@ -45,6 +45,10 @@ def test_one_autonomous_stacking_step(tmp_path):
     assert np.all(np.diff(traj["times"]) > 0)
     verified = next(e for e in log if e["kind"] == "verified")
     assert verified["success"] and verified["error_m"] < 0.02
+    # the critic said done and the simulator's truth agrees: one true positive, reported, nothing else counted
+    assert verified["critic_vs_truth"] == "true_pos"
+    assert res.critic == {"true_pos": 1, "false_pos": 0, "false_neg": 0, "true_neg": 0}
+    assert res.to_json()["critic"] == res.critic
 
 
 def test_cli_help_and_bad_task():

@@ -4,7 +4,9 @@ Each task runs ``trials`` episodes (seeds ``seed``, ``seed + 1``, ...) under the
 auto-approving supervisor with the default failure-mode mix. Per task it reports
 the episode success rate, the per-step success (the fraction of trials with at least
 k steps done, like the paper's long-horizon figure), recoveries triggered and
-succeeded, and the wall time per executed step; and it draws per-step success per
+succeeded, the critic's verdicts against ground truth per executed step
+(``critic_true_pos``, ``critic_false_pos``, ``critic_false_neg``, ``critic_true_neg``),
+and the wall time per executed step; and it draws per-step success per
 task into a PNG.
 """
 
@@ -21,6 +23,7 @@ from novaplan_core.bench.engines import ENGINES, EpisodeOutcome, EpisodeSpec, en
 from novaplan_core.bench.machine import machine_record
 from novaplan_core.config import NovaPlanConfig
 from novaplan_core.errors import ConfigError
+from novaplan_core.planning.loop_base import CRITIC_OUTCOMES
 
 
 def summarise(task_results: Sequence[dict], steps_total: int) -> dict:
@@ -37,8 +40,12 @@ def summarise(task_results: Sequence[dict], steps_total: int) -> dict:
     # an episode with fewer steps (the block in the first drawer searched) that finished has done them all
     own = np.array([r.get("steps_total", steps_total) for r in task_results])
     executed = sum(max(1, r.get("executed_steps", 0)) for r in task_results)
+    # the critic's verdict against ground truth per executed step, summed (episodes without an evaluator add none)
+    critic = {f"critic_{k}": int(sum((r.get("critic") or {}).get(k, 0) for r in task_results))
+              for k in CRITIC_OUTCOMES}
     return {
         "success_rate": float(np.mean([r["success"] for r in task_results])),
+        **critic,
         "step_success": [float(np.mean(done >= np.minimum(k, own))) for k in range(1, steps_total + 1)],
         "recoveries_triggered": int(sum(r["recoveries"] for r in task_results)),
         "recoveries_succeeded": int(sum(r.get("recoveries_succeeded", 0) for r in task_results)),

@@ -36,6 +36,7 @@ from novaplan_core.planning import decisions
 from novaplan_core.planning.grounding import GroundedMotion
 from novaplan_core.planning.imagination import Imaginer
 from novaplan_core.planning.loop_base import (  # noqa: F401  (re-exported: the loop's public records)
+    CRITIC_OUTCOMES,
     HEADLESS_TICK_S,
     MAX_REGENERATIONS,
     VIEWER_TICK_S,
@@ -43,6 +44,7 @@ from novaplan_core.planning.loop_base import (  # noqa: F401  (re-exported: the 
     EpisodeResult,
     Listener,
     StepTiming,
+    critic_outcome,
     scene_body,
 )
 from novaplan_core.planning.loop_candidates import CandidateStage, _Candidates
@@ -352,6 +354,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             carried = self._restore(self._resume)
         steps_done, recoveries, error, success = carried.steps_done, carried.recoveries, None, False
         recovered, executed = carried.recovered, carried.executed
+        critic = dict.fromkeys(CRITIC_OUTCOMES, 0)  # the critic against ground truth (reported, never decided on)
         self.timings = list(carried.timings)
         self._plan, self._planned = list(carried.plan), carried.planned
         # each step may fail and be recovered max_recovery_attempts times; one more attempt after that
@@ -475,8 +478,12 @@ class EpisodeRunner(CandidateStage, GroundingStage):
                     failed = (step_proposal, target)
                 timing["verify_s"] = time.time() - t
                 truth = self._steps_held(len(history))
+                judged = critic_outcome(verdict.success, truth, len(history)) if self.evaluator is not None else None
+                if judged is not None:
+                    critic[judged] += 1
                 self._emit("verified", step, {"success": verdict.success, "reason": verdict.reason,
-                                              "error_m": verdict.error_m, "ground_truth_steps": truth},
+                                              "error_m": verdict.error_m, "ground_truth_steps": truth,
+                                              "critic_vs_truth": judged},
                            success=verdict.success, reason=verdict.reason)
                 self.timings.append(StepTiming(**timing))
                 self.log.event("timing", step, **timing)
@@ -509,7 +516,7 @@ class EpisodeRunner(CandidateStage, GroundingStage):
             episode_id=self.episode_id, success=success, steps_completed=steps_done,
             steps_total=self.task.steps_total, recoveries=recoveries, wall_s=wall, dir=str(self.log.dir),
             recoveries_succeeded=recovered, executed_steps=executed,
-            error=error, timings=tuple(self.timings),
+            error=error, timings=tuple(self.timings), critic=critic if self.evaluator is not None else None,
         )
         self._emit("episode_done", step, {**res.to_json(), "error": error}, success=success, steps_completed=steps_done)
         self.log.write_json(self.log.dir / "closed_loop_summary.json", {**res.to_json(), "error": error,

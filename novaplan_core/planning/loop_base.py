@@ -96,14 +96,38 @@ class EpisodeResult:
     """Recovery steps (a step after a failed one) whose verification passed."""
     executed_steps: int = 0
     """Steps executed, recoveries included."""
+    critic: dict[str, int] | None = None
+    """The critic's verdicts against the cell's ground truth, counted per executed step (``CRITIC_OUTCOMES``
+    keys); None without an evaluator. A resumed episode counts the steps after the resume."""
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "episode_id": self.episode_id, "success": self.success, "steps_completed": self.steps_completed,
             "steps_total": self.steps_total, "recoveries": self.recoveries,
             "recoveries_succeeded": self.recoveries_succeeded, "executed_steps": self.executed_steps,
             "wall_s": round(self.wall_s, 2), "dir": self.dir,
         }
+        if self.critic is not None:
+            out["critic"] = dict(self.critic)
+        return out
+
+
+CRITIC_OUTCOMES = ("true_pos", "false_pos", "false_neg", "true_neg")
+"""How a step's verdict compares with the ground truth: said done and done, said done but not, said failed but
+done, said failed and not done."""
+
+
+def critic_outcome(said_done: bool, steps_held: int, steps_believed: int) -> str:
+    """One of ``CRITIC_OUTCOMES`` for a step's verdict (bookkeeping from an evaluator: never a decision).
+
+    Args:
+        said_done: the verdict the loop acted on.
+        steps_held: the task's steps that hold in the true state after the step.
+        steps_believed: the steps the loop counts as done after the verdict (this one included when said done).
+    """
+    if said_done:
+        return "true_pos" if steps_held >= steps_believed else "false_pos"
+    return "false_neg" if steps_held > steps_believed else "true_neg"
 
 
 
