@@ -49,7 +49,7 @@ class _OneReplyServer:
 
     def __init__(self, frame: bytes):
         self.frame = frame
-        self.ctx = zmq.Context()
+        self.ctx: zmq.Context = zmq.Context.instance()  # shared: a private context collected with its socket hangs in term()
         self.sock = self.ctx.socket(zmq.REP)
         self.sock.setsockopt(zmq.LINGER, 0)
         self.endpoint = f"tcp://127.0.0.1:{self.sock.bind_to_random_port('tcp://127.0.0.1')}"
@@ -63,7 +63,6 @@ class _OneReplyServer:
 
     def close(self) -> None:
         self.sock.close(linger=0)
-        self.ctx.term()
 
 
 def _reply_to(frame: bytes, **client_kw: object) -> Exception:

@@ -277,7 +277,10 @@ class GraspGenZMQClient:
         self.num_grasps = int(num_grasps)
         self.T_offset = offset_transform(tcp_offset_m, closing_yaw_rad)
         self.infer_options = dict(infer_options or {})
-        self._ctx = zmq.Context()
+        # The process's shared context, never a private one: a private context collected by the garbage
+        # collector together with its socket blocks forever in term() (the socket's weak reference is
+        # cleared first, so the context cannot close it). Each client closes only its own socket.
+        self._ctx: zmq.Context = zmq.Context.instance()
         self._sock: zmq.Socket | None = None
         self._lock = threading.Lock()
         self._healthy = False
@@ -359,10 +362,9 @@ class GraspGenZMQClient:
         return reply
 
     def close(self) -> None:
-        """Close the socket and the ZMQ context; the client is unusable afterwards."""
+        """Close the client's socket (the shared ZMQ context stays for other clients); idempotent."""
         with self._lock:
             self._drop_socket()
-            self._ctx.term()
 
     def __enter__(self) -> GraspGenZMQClient:
         return self

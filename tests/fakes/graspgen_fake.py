@@ -67,7 +67,7 @@ class FakeGraspGenServer:
         self.requests: list[dict] = []
         """Every decoded request, in arrival order."""
         self._rng = np.random.default_rng(seed)
-        self._ctx = zmq.Context()
+        self._ctx: zmq.Context = zmq.Context.instance()  # shared: a private context collected with its socket hangs in term()
         self._sock = self._ctx.socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
         self.port = self._sock.bind_to_random_port("tcp://127.0.0.1")
@@ -84,7 +84,6 @@ class FakeGraspGenServer:
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._sock.close(linger=0)  # idempotent; the thread closes it too when it ran
-        self._ctx.term()
 
     def __enter__(self) -> FakeGraspGenServer:
         return self.start()

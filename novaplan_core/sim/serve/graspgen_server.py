@@ -43,7 +43,7 @@ class SimGraspGenServer:
         self.proposer = AntipodalGraspProposer.from_config(self.cfg)
         self.T_tcp_base = np.linalg.inv(offset_transform(tcp_offset_m))
         self._rng = np.random.default_rng(seed)
-        self._ctx = zmq.Context()
+        self._ctx: zmq.Context = zmq.Context.instance()  # shared: a private context collected with its socket hangs in term()
         self._sock = self._ctx.socket(zmq.REP)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.MAXMSGSIZE, DEFAULT_MAX_MESSAGE_BYTES)
@@ -62,7 +62,6 @@ class SimGraspGenServer:
         if self._thread.is_alive():
             self._thread.join(timeout=timeout_s)
         self._sock.close(linger=0)
-        self._ctx.term()
 
     def _serve(self) -> None:
         while not self._stop.is_set():
