@@ -69,6 +69,7 @@ def test_a_new_observation_is_perceived_anew_and_a_dead_one_forgotten(sorting_ob
     b = dataclasses.replace(sorting_obs)  # equal value, other object: its own pass
     perceive_blocks(b)
     assert sum(counts.values()) == 2 * len(HSV_RANGES)
+    gc.collect()  # passes other tests left as garbage go first: only a's and b's may go below
     alive = op.passes_alive()
     del a, b
     gc.collect()
