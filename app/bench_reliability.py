@@ -369,7 +369,7 @@ def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
     """One episode killed ``cfg.kills`` times at random moments, checked and resumed after each kill."""
     say = progress or (lambda _m: None)
     rng = random.Random(cfg.seed)
-    runs_root = Path(runs_root)
+    runs_root = Path(runs_root).resolve()  # the episode runs from the repository root: never relative to our cwd
     runs_root.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix="novaplan_kill_rrd_"))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
