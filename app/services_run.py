@@ -21,15 +21,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from novaplan_core.backends.registry import (
-    make_grasp_proposer,
-    make_hand_estimator,
-    make_imaginer,
-    make_planner,
-    make_robot_factory,
-)
 from novaplan_core.config import NovaPlanConfig
-from novaplan_core.errors import ConfigError
 
 SERVICE_DEFAULTS = {"video": "novaplan", "depth": "novaplan", "hand": "novaplan", "grasp": "graspgen"}
 """What each role uses with ``--backends services`` unless its own flag names another real backend."""
@@ -60,27 +52,19 @@ def run_services(args: argparse.Namespace, cfg: NovaPlanConfig, progress: Any, s
         on_runner: called with each ``EpisodeRunner`` before it runs (to wire the stop signal).
     """
     from app.progress import RolloutProgressBar
-    from novaplan_core.backends.handoff_cell import DeclaredTask, HandoffCell
+    from app.services_console import ServicesEpisode
     from novaplan_core.planning.loop import EpisodeRunner
     from novaplan_core.supervisor import AutoSupervisor
-    from novaplan_core.tasks import declared
 
-    if args.inject:
-        raise ConfigError("--inject acts on the simulated world: with --backends services the controller's side "
-                          "injects failures, not the planning process")
-    if args.robot not in ("sim", "handoff"):
-        raise ConfigError(f"--robot {args.robot}: --backends services executes through the file handoff")
-    roles = services_roles(args)
-    declaration = declared(args.task)
-    handoff_dir = Path(args.handoff_dir or DEFAULT_HANDOFF_DIR)
-    cell = HandoffCell(handoff_dir, declaration, wait_s=args.handoff_wait)
+    services = ServicesEpisode.from_args(args)  # the console's factory: one set of checks and role defaults
+    roles, cell, handoff_dir = dict(services.roles), services.cell, services.handoff_dir
     episodes = []
     task = None
     for k in range(args.episodes):
         if stop.is_set():
             break
         seed = args.seed + k
-        task = DeclaredTask.of(declaration, seed, goal=args.goal)
+        task = services.task(seed, goal=args.goal)
         progress(f"episode {k + 1}/{args.episodes}: {task.name}, seed {seed} (services: {roles}, "
                  f"handoff {handoff_dir})")
 
@@ -90,16 +74,12 @@ def run_services(args: argparse.Namespace, cfg: NovaPlanConfig, progress: Any, s
         bar = RolloutProgressBar(sys.stderr, prefix=f"  ep {k + 1}: ", timestamps=True)
         runner = EpisodeRunner(
             cell, task, AutoSupervisor(), cfg, runs_root=Path(args.runs_dir), seed=seed, progress=step_progress,
-            listeners=[bar], planner=make_planner(args.vlm, task.goal, cfg),
-            grasp_proposer=make_grasp_proposer(roles["grasp"], cfg.grasp),
-            imaginer=make_imaginer(roles["video"], roles["depth"], None),
-            hand_estimator=make_hand_estimator(roles["hand"]),
-            robot_factory=make_robot_factory("handoff", str(handoff_dir), args.handoff_wait, None),
+            listeners=[bar], **services.runner_roles(task, cfg),
         )
         if on_runner is not None:
             on_runner(runner)
         res = runner.run()
-        evaluation = cell.reset_robot.evaluation()
+        evaluation = services.evaluation()
         note = f" ({res.error})" if res.error else ""
         progress(f"episode {k + 1}: {'success' if res.success else 'failure'}, "
                  f"{res.steps_completed}/{res.steps_total} steps, {res.wall_s:.1f} s{note}")
