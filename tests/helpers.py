@@ -66,6 +66,11 @@ def wait_for(cond: Callable[[], T], what: str, *, ceiling_s: float = STAGE_CEILI
         time.sleep(poll_s)
 
 
+def not_over(app: Any) -> bool:
+    """A console's episode is not over: not started yet (the test takes control first) or still running."""
+    return app.runner is None or app.episode_running
+
+
 def stacking_proposal(obj: str = "blue", target: str = "red") -> Proposal:
     return Proposal(
         action=f"Reach to the {obj} block, grasp it from the top, lift it, move it above the {target} block, "

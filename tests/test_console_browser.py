@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
 
 SCREENSHOT = Path("/tmp/console.png")
 MIN_JOINT_CHANGE_RAD = 0.05
@@ -45,7 +45,7 @@ def _block_positions(app) -> dict[str, np.ndarray]:
 def _wait_enabled(button, app, what: str, ceiling_s: float = STAGE_CEILING_S) -> None:
     """Wait until ``button`` is enabled; fails naming ``what``, early if the episode ends first."""
     wait_for(button.is_enabled, f"{what} to be enabled", ceiling_s=ceiling_s,
-             alive=lambda: app.episode_running, status=lambda: app.status_text, poll_s=0.25)
+             alive=lambda: not_over(app), status=lambda: app.status_text, poll_s=0.25)
 
 
 def _approve_until(page, app, kind: str) -> None:
@@ -64,7 +64,7 @@ def _approve_until(page, app, kind: str) -> None:
                      ceiling_s=UI_CEILING_S, status=lambda: app.status_text)
         return False
 
-    wait_for(step, f"a {kind} request", ceiling_s=STAGE_CEILING_S, alive=lambda: app.episode_running,
+    wait_for(step, f"a {kind} request", ceiling_s=STAGE_CEILING_S, alive=lambda: not_over(app),
              status=lambda: app.status_text, poll_s=0.25)
 
 

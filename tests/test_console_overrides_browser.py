@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
 
 VIEWER_WAIT_S = 3.0
 """How long a viewer's click is given to (wrongly) be submitted, seconds."""
@@ -67,7 +67,7 @@ def _fill(page, label: str, text: str) -> None:
 
 def _wait(cond, what: str, app, ceiling_s: float = UI_CEILING_S) -> Any:
     """Wait on an event of the episode or the page (see ``tests.helpers.wait_for``)."""
-    return wait_for(cond, what, ceiling_s=ceiling_s, alive=lambda: app.episode_running,
+    return wait_for(cond, what, ceiling_s=ceiling_s, alive=lambda: not_over(app),
                     status=lambda: app.status_text)
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
 
 VIEWPORT: Any = {"width": 1600, "height": 1000}
 """Browser viewport, CSS pixels: the size the issue was reported at."""
@@ -34,7 +34,7 @@ def _free_port() -> int:
 
 
 def _wait(cond, what: str, app, ceiling_s: float = UI_CEILING_S) -> Any:
-    return wait_for(cond, what, ceiling_s=ceiling_s, alive=lambda: app.episode_running,
+    return wait_for(cond, what, ceiling_s=ceiling_s, alive=lambda: not_over(app),
                     status=lambda: app.status_text)
 
 
