@@ -12,10 +12,11 @@ Four parts, each counted in the run that reports it:
   killed episode's run directory (hostile path parameters and artifact paths, NaN and huge
   numbers, broken JSON bodies, the right token, a wrong one and none, foreign Origins). A 5xx or
   a dropped connection counts.
-- ``kills`` / ``runs_readable``: one headless episode (``novaplan run``) killed with SIGKILL at
+- ``kills`` / ``runs_readable``: a headless episode (``novaplan run``) killed with SIGKILL at
   ``kills`` random moments; after each kill the run directory must open in ``export-rrd`` and in
   Replay (every step), and ``novaplan resume`` continues it; after the last kill a resume finishes
-  it (``resumed_to_end``).
+  it (``resumed_to_end``). An episode that ends before a kill comes hands the remaining kills to a
+  new one (``ended_before_kill``), so every run counts ``kills`` SIGKILLs.
 - ``estop_to_hold_ms``: ``POST /api/estop`` (with the token) while the simulated FR3 executes a
   trajectory paced to wall-clock time, as in the console; the time from sending the request to
   the controller commanding the hold (``SimArmController._brake``), median of ``estop_trials``
@@ -366,26 +367,42 @@ def _wait_for_step(run_dir: Path, last: int | None, proc: subprocess.Popen, time
 
 def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
                     progress: Callable[[str], None] | None = None) -> dict:
-    """One episode killed ``cfg.kills`` times at random moments, checked and resumed after each kill."""
+    """``cfg.kills`` SIGKILLs of headless episodes at random moments, each checked and resumed.
+
+    The kills go to one episode (``novaplan run``, then ``novaplan resume`` after each kill). An
+    episode that ends before its next kill comes (a fast machine finishes it within the random
+    delay) is not a kill: it is logged under ``ended_before_kill`` and the remaining kills go to a
+    new episode (the next seed), so ``kills`` always reaches ``cfg.kills``. Every episode killed and
+    not finished is resumed to its end afterwards.
+    """
     say = progress or (lambda _m: None)
     rng = random.Random(cfg.seed)
     runs_root = Path(runs_root).resolve()  # the episode runs from the repository root: never relative to our cwd
     runs_root.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix="novaplan_kill_rrd_"))
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    before = {p.name for p in runs_root.iterdir()}
-    cmd = _novaplan("run", "--task", cfg.kill_task, "--seed", str(cfg.seed), "--runs-dir", str(runs_root),
-                    "--rollouts", str(cfg.kill_rollouts), "--json")
+    run_dirs: list[Path] = []
     run_dir: Path | None = None
+    cmd: list[str] = []
     kills: list[dict] = []
+    ended: list[dict] = []
     readable = 0
-    for k in range(cfg.kills):
+    max_attempts = 3 * cfg.kills + 3  # an episode per attempt at worst: a bound, never an endless loop
+    for _attempt in range(max_attempts):
+        if len(kills) >= cfg.kills:
+            break
+        k = len(kills)
+        if run_dir is None:  # a new episode
+            seed = cfg.seed + len(run_dirs)
+            before = {p.name for p in runs_root.iterdir()}
+            cmd = _novaplan("run", "--task", cfg.kill_task, "--seed", str(seed), "--runs-dir", str(runs_root),
+                            "--rollouts", str(cfg.kill_rollouts), "--json")
         log_path = run_dir / "events.jsonl" if run_dir is not None else runs_root / "(not yet)"
         size0 = log_path.stat().st_size if log_path.is_file() else 0
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
                                 cwd=Path(__file__).parents[1])
         try:
-            if run_dir is None:  # the first run: wait for its directory
+            if run_dir is None:  # the episode's first run: wait for its directory
                 deadline = time.monotonic() + 300.0
                 while run_dir is None and time.monotonic() < deadline and proc.poll() is None:
                     new = [p for p in runs_root.iterdir() if p.name not in before and p.is_dir()]
@@ -393,6 +410,7 @@ def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
                     time.sleep(0.05)
                 if run_dir is None:
                     raise NovaPlanError(f"`{' '.join(cmd)}` made no run directory under {runs_root}")
+                run_dirs.append(run_dir)
                 log_path = run_dir / "events.jsonl"
             if not _wait_for_growth(log_path, size0, proc, 300.0):
                 raise NovaPlanError(f"kill {k + 1}: the episode wrote no event (exit {proc.poll()})")
@@ -415,28 +433,46 @@ def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
                 proc.kill()
             proc.wait(timeout=30.0)
         ok, note = run_readable(run_dir, scratch)
-        readable += ok
         state = _last_step(run_dir)
-        kills.append({"kill": k + 1, "after_s": round(delay, 2), "finished_before": finished, "readable": ok,
-                      "note": note, "last_completed_step": state})
+        record = {"after_s": round(delay, 2), "readable": ok, "note": note, "last_completed_step": state,
+                  "run": run_dir.name}
+        if finished:  # the episode ended within the delay: no kill happened; the next kill goes to a new one
+            ended.append({**record, "exit": proc.returncode})
+            say(f"{run_dir.name} ended before kill {k + 1} came ({delay:.1f} s); the next kill goes to a new episode")
+            run_dir = None
+            continue
+        readable += ok
+        kills.append({"kill": k + 1, **record})
         say(f"kill {k + 1}/{cfg.kills} after {delay:.1f} s: {'readable' if ok else 'NOT readable: ' + note}; "
             f"last completed step {state}")
-        if finished:
-            break
         cmd = _novaplan("resume", str(run_dir), "--json")
+    else:
+        if len(kills) < cfg.kills:
+            raise NovaPlanError(f"only {len(kills)} of {cfg.kills} kills in {max_attempts} attempts: every "
+                                f"episode ended within its random delay (kill_max_delay_s={cfg.kill_max_delay_s})")
+    episodes = [_resume_to_end(d, cfg, env, scratch, say) for d in run_dirs]
+    return {"kills": len(kills), "runs_readable": readable,
+            "resumed_to_end": bool(episodes) and all(e["resumed_to_end"] for e in episodes),
+            "final_readable": bool(episodes) and all(e["final_readable"] for e in episodes),
+            "episodes": episodes, "run_dirs": [str(d) for d in run_dirs],
+            "kill_log": kills, "ended_before_kill": ended}
+
+
+def _resume_to_end(run_dir: Path, cfg: ReliabilityBenchConfig, env: dict, scratch: Path,
+                   say: Callable[[str], None]) -> dict:
+    """Resume a killed episode until it ends; its summary and whether the finished run still reads."""
     final: dict[str, Any] = {}
-    if run_dir is not None and not (run_dir / "closed_loop_summary.json").is_file():
-        say("resuming to the end")
+    if not (run_dir / "closed_loop_summary.json").is_file():
+        say(f"resuming {run_dir.name} to the end")
         out = subprocess.run(_novaplan("resume", str(run_dir), "--json"), capture_output=True, text=True,
                              env=env, timeout=cfg.kill_timeout_s, cwd=Path(__file__).parents[1])
         lines = out.stdout.strip().splitlines()
         final = {"exit": out.returncode, "stderr_tail": out.stderr.strip().splitlines()[-3:],
                  "result": json.loads(lines[-1]) if lines and lines[-1].startswith("{") else None}
-    summary = _summary(run_dir) if run_dir is not None else None
-    ok, note = run_readable(run_dir, scratch) if run_dir is not None else (False, "no run")
-    return {"kills": len(kills), "runs_readable": readable, "resumed_to_end": summary is not None,
-            "final_readable": ok, "final_note": note, "episode": summary, "run_dir": str(run_dir),
-            "kill_log": kills, "final_resume": final}
+    summary = _summary(run_dir)
+    ok, note = run_readable(run_dir, scratch)
+    return {"run_dir": str(run_dir), "resumed_to_end": summary is not None, "final_readable": ok,
+            "final_note": note, "episode": summary, "final_resume": final}
 
 
 def _last_step(run_dir: Path) -> int | None:
@@ -565,7 +601,9 @@ def run_reliability_benchmark(cfg: ReliabilityBenchConfig | None = None, *, runs
         "kills": kills["kills"], "runs_readable": kills["runs_readable"], "resumed_to_end": kills["resumed_to_end"],
         "estop_to_hold_ms": estop["estop_to_hold_ms"],
         "targets_met": {"trajectories": traj["trajectories_refused"] == traj["trajectories_corrupted"],
-                        "api": api["api_5xx"] == 0, "kills": kills["runs_readable"] == kills["kills"],
+                        "api": api["api_5xx"] == 0,
+                        "kills": kills["kills"] == cfg.kills and kills["runs_readable"] == kills["kills"]
+                        and bool(kills["resumed_to_end"]),
                         "estop": estop["estop_target_met"]},
         "wall_s": round(time.perf_counter() - t0, 1),
         "config": asdict(cfg),
