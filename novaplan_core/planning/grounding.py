@@ -180,6 +180,25 @@ def narrow_release(motion: GroundedMotion, opening_m: float) -> GroundedMotion:
     return dataclasses.replace(motion, gripper=grip)
 
 
+JAW_HALF_TURN = np.diag([-1.0, -1.0, 1.0, 1.0])
+"""A half turn about the TCP's approach axis (z): a parallel jaw holds the same there, its fingers swapped."""
+
+
+def half_turned(motion: GroundedMotion) -> GroundedMotion:
+    """``motion`` with the jaws a half turn about their approach axis at every waypoint but the park pose.
+
+    The carried object follows the same path (every waypoint of ``frame_path`` but ``park`` is the
+    grasp moved rigidly with the object, or shifted along the world vertical, and both commute with a
+    turn about the TCP's z); only the arm's joint path differs: the wrist turns the other way, which
+    can keep a carry off the joint limits and branch flips the grasp's own yaw runs into.
+    """
+    Ts = motion.Ts_world_tcp.copy()
+    turn = np.array([label != "park" for label in motion.labels])
+    Ts[turn] = Ts[turn] @ JAW_HALF_TURN
+    grasp = dataclasses.replace(motion.grasp, T_world_tcp=motion.grasp.T_world_tcp @ JAW_HALF_TURN)
+    return dataclasses.replace(motion, grasp=grasp, Ts_world_tcp=Ts)
+
+
 def frame_path(
     grasp: Grasp, Ts_transport: np.ndarray, cfg: NovaPlanConfig, T_world_park: np.ndarray | None,
     source: str, frames: np.ndarray, Ms_cam: np.ndarray, switch_record: dict,

@@ -15,7 +15,7 @@ from novaplan_core.errors import (
     TrackingError,
 )
 from novaplan_core.geometry.rotations import rot_z
-from novaplan_core.perception.can import perceive_track_object
+from novaplan_core.perception.can import can_attachment_points, is_can, perceive_track_object
 from novaplan_core.perception.fmb import FLAT_SPREAD_M, PerceivedPart, perceive_part
 from novaplan_core.perception.hand_flow import HandFlowResult, HandTrack, calibrate_hand_flow
 from novaplan_core.perception.hand_frames import hand_track_from_frames
@@ -28,7 +28,7 @@ from novaplan_core.perception.segmentation import colour_of
 from novaplan_core.planning import decisions
 from novaplan_core.planning.assembly_plan import AssemblyPlan
 from novaplan_core.planning.grasp_choice import GraspChoice, choose_grasp, operator_grasp
-from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow
+from novaplan_core.planning.grounding import GroundedMotion, ground_object_flow, half_turned
 from novaplan_core.planning.hand_grounding import contact_points_world, ground_hand_flow, motion_onset
 from novaplan_core.planning.loop_base import LoopBase
 from novaplan_core.planning.outputs import write_execution_step
@@ -116,7 +116,12 @@ class GroundingStage(LoopBase):
         # knows a kit part by its name
         target = dataclasses.replace(target, name=proposal.track_object)
         support, seat = _support(obs, blocks, proposal.target_object, self.planner.receptacles)
-        self._safety_perception = (obs, target, support, seat)  # what the motion's collision world is built from
+        attached = None  # a can's spout is another colour: still the can, no obstacle where the can stood
+        if is_can(proposal.track_object):
+            cfg_s = self.cfg.safety
+            attached = can_attachment_points(obs, proposal.track_object, cfg_s.table_top_z_m + cfg_s.table_band_m)
+        # what the motion's collision world is built from
+        self._safety_perception = (obs, target, support, seat, attached)
         theta = self.cfg.switch.theta_max_deg
         evaluation = object_flow_evaluation(analysis.flow, theta, self.cfg.switch.min_rotation_points)
         hand: HandFlowResult | None = None
@@ -240,26 +245,42 @@ class GroundingStage(LoopBase):
     def _plan_motion(self, step: int, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> tuple[JointTrajectory, SafetyReport]:
         # Straight Cartesian segments first. The two free-space ends can cross an IK branch flip from a
         # turned wrist: then the approach from the current pose to the first waypoint, and the retreat
-        # to park, go in joint space instead (the safety check below covers the swept arm).
+        # to park, go in joint space instead (the safety check below covers the swept arm). A carry the
+        # grasp's yaw cannot follow (a joint limit, a branch flip mid-carry) is planned again with the
+        # jaws a half turn about their approach: the same object path, the wrist turning the other way.
         variants: list[tuple[bool, np.ndarray | None]] = [(False, None), (True, None)]
         if grounded.labels[-1] == "park":
             variants += [(False, HOME_QPOS), (True, HOME_QPOS)]
-        errors: list[IKError] = []
-        for approach_joint, q_last in variants:
-            try:
-                traj = plan_joint_trajectory(self.kin, grounded.Ts_world_tcp, grounded.gripper, obs.q,
-                                             self.cfg.motion, q_last=q_last, approach_in_joint_space=approach_joint)
+        motions = [("grasp", grounded)]
+        if proposal.mode != "non_prehensile":  # a push's contact finger is not interchangeable
+            motions.append(("half-turned grasp", half_turned(grounded)))
+        errors: list[str] = []
+        planned: tuple[JointTrajectory, GroundedMotion] | None = None
+        for jaws, motion in motions:
+            for approach_joint, q_last in variants:
+                try:
+                    planned = (plan_joint_trajectory(self.kin, motion.Ts_world_tcp, motion.gripper, obs.q,
+                                                     self.cfg.motion, q_last=q_last,
+                                                     approach_in_joint_space=approach_joint), motion)
+                    break
+                except IKError as e:
+                    how = (f"{jaws}, {'joint-space' if approach_joint else 'straight'} approach"
+                           + (", joint-space retreat to park" if q_last is not None else ""))
+                    errors.append(f"{how}: {e}")
+            if planned is not None:
                 break
-            except IKError as e:
-                errors.append(e)
-        else:
-            raise errors[0]  # the straight plan's reason
+        if planned is None:  # every variant's reason: the straight plan's alone hides why the others failed
+            raise IKError(f"no motion plan for the {len(errors)} variants tried; " + "; ".join(errors))
+        traj, used = planned
+        if used is not grounded:
+            self.log.event("grasp_half_turned", step, T_world_tcp=used.grasp.T_world_tcp,
+                           reason="; ".join(errors))
         report = check_motion(self.kin, traj, self.cfg.motion, self.cfg.safety,
-                              self._collision_model(obs, proposal, grounded))
+                              self._collision_model(obs, proposal, used))
         sd = self.log.step_dir(step)
         atomic_save_npz(sd / "trajectory.npz", times=traj.times, q=traj.q, qd=traj.qd, gripper=traj.gripper,
-                 Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=grounded.Ts_world_tcp)
-        write_execution_step(sd / "execution_step", grounded, obs.T_world_cam)
+                 Ts_world_tcp=traj.Ts_world_tcp, waypoints_world_tcp=used.Ts_world_tcp)
+        write_execution_step(sd / "execution_step", used, obs.T_world_cam)
         self._emit("trajectory_planned", step,
                    {"duration_s": traj.duration, "safety": {"ok": report.ok, "violations": list(report.violations)}},
                    traj=traj, safety=report)
@@ -267,12 +288,12 @@ class GroundingStage(LoopBase):
 
     def _collision_model(self, obs: Observation, proposal: Proposal, grounded: GroundedMotion) -> CollisionModel:
         """The safety check's world, from perception only: the static cell (config), the observation's
-        points without the grasped object, the support's points apart, and the grasped object's points
-        carried with the grasp (not for a push, nor for a drawer, which its slide guides)."""
+        points without the grasped object (nor a can's spout), the support's points apart, and the grasped
+        object's points carried with the grasp (not for a push, nor for a drawer, which its slide guides)."""
         seen = getattr(self, "_safety_perception", None)
         if seen is None or seen[0] is not obs:
             raise PerceptionError("the motion's collision world needs the grounding's perception of this observation")
-        _, target, support, seat = seen
+        _, target, support, seat, attached = seen
         if getattr(self, "_robot_geometry", None) is None:
             self._robot_geometry = RobotGeometry(self.world.scene.model)  # the robot's own model, not the cell's
         pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, stride=self.cfg.safety.cloud_stride_px)
@@ -283,7 +304,7 @@ class GroundingStage(LoopBase):
             self._robot_geometry, self.cfg.safety, transform_points(obs.T_world_cam, pts_cam), obs.q, obs.gripper,
             grasped_points=target.points, support_points=support_pts,
             T_world_tcp_grasp=grounded.grasp.T_world_tcp if carried else None,
-            T_world_tcp_release=release if carried else None,
+            T_world_tcp_release=release if carried else None, attached_points=attached,
         )
 
     def _write_selected(self, step: int, rollout: Rollout, analysis: RolloutAnalysis) -> None:

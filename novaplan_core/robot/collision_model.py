@@ -7,7 +7,10 @@
 - the **perceived points** of the current observation (depth at ``cloud_stride_px``, world frame),
   minus the table band, minus what lies within ``robot_filter_m`` of the robot's own geometry at the
   observed joint angles, minus what lies within ``grasped_exclusion_m`` of the grasped object's
-  points or of their convex hull (what its mask missed, a strut or an edge, is still the object). Points of the support (what the object is set on: a block, a cup, a slot, a board) are
+  points or of their convex hull (what its mask missed, a strut or an edge, is still the object), and
+  of its ``attached_points`` (parts of another colour that join it, a watering can's spout: excluded,
+  so the object does not meet itself where it stood, but not carried: the check does not cover
+  them while held). Points of the support (what the object is set on: a block, a cup, a slot, a board) are
   kept apart: they may lie up to ``support_margin_m`` inside the robot's geometry (placing presses
   the jaws onto the support), and the held object may touch them (that contact is the goal). The
   support is the named target's points and whatever lies within ``support_contact_m`` of the
@@ -314,7 +317,7 @@ class PerceivedCollisionModel:
         cls, robot: RobotGeometry, cfg: SafetyConfig, points_world: np.ndarray, q_observed: np.ndarray,
         gripper_observed: float, *, grasped_points: np.ndarray | None = None,
         support_points: np.ndarray | None = None, T_world_tcp_grasp: np.ndarray | None = None,
-        T_world_tcp_release: np.ndarray | None = None,
+        T_world_tcp_release: np.ndarray | None = None, attached_points: np.ndarray | None = None,
     ) -> PerceivedCollisionModel:
         """Build the world from one observation's points.
 
@@ -332,6 +335,9 @@ class PerceivedCollisionModel:
             T_world_tcp_release: (4, 4) where the jaws open again: the perceived points within
                 ``support_contact_m`` of the carried object there are the support too (a socket's walls,
                 a board no name points to).
+            attached_points: (A, 3) perceived points of parts of the grasped object its points leave out
+                (``perception.can.can_attachment_points``: a can's spout), world frame: excluded from the
+                world like ``grasped_points``, not carried.
         """
         P = np.asarray(points_world, float).reshape(-1, 3)
         P = P[np.all(np.isfinite(P), axis=1)]
@@ -352,6 +358,11 @@ class PerceivedCollisionModel:
             d, _ = cKDTree(G).query(P, distance_upper_bound=cfg.grasped_exclusion_m)
             P = P[~np.isfinite(d)]
             P = P[~_inside_hull(G, P, cfg.grasped_exclusion_m)]  # parts of it its mask missed (a strut, an edge)
+        A = np.zeros((0, 3)) if attached_points is None else np.asarray(attached_points, float).reshape(-1, 3)
+        A = A[np.all(np.isfinite(A), axis=1)]
+        if len(A) and len(P):  # the object's own parts of another colour, not an obstacle where it stood
+            d, _ = cKDTree(A).query(P, distance_upper_bound=cfg.grasped_exclusion_m)
+            P = P[~np.isfinite(d)]
         S = np.zeros((0, 3)) if support_points is None else np.asarray(support_points, float).reshape(-1, 3)
         S = S[np.all(np.isfinite(S), axis=1)]
         if T_world_tcp_release is not None and T_world_tcp_grasp is not None and len(G) and len(P):
