@@ -20,8 +20,7 @@ rollouts x 41 frames at 640x480, 5 interleaved repeats, load average 3.4-5.3, th
 patched to release its GL context after each frame so two threads can share it): median
 11.6 s with 1 worker, 12.2 s with 2 (2 workers / 1 = 1.05; CPU 7.8 s vs 8.1 s). Rendering,
 56% of a rollout, is serialised by the GL lock and there is no idle core to overlap the
-rest on. More than 1 also needs ``sim.render`` to release its EGL context after each frame:
-unpatched, a context stays current on the thread that used it last and other threads fail."""
+rest on. (``sim.render`` now releases its GL context after each frame, so any thread can render.)"""
 IMAGINED_MEMORY = 256
 """Last frames the simulated imaginer remembers the scene state of (for first-last-frame recovery)."""
 
@@ -125,10 +124,9 @@ class SimImaginer:
             if type(exc).__module__.startswith("OpenGL"):  # PyOpenGL's EGL/GL errors
                 raise RenderError(
                     f"simulated rollout {rollout_id} could not render on thread "
-                    f"{threading.current_thread().name!r} ({type(exc).__name__}): the renderer's GL context "
-                    "stays current on the thread that used it last, so simulated rollouts must run one at a "
-                    "time on the loop's thread; set max_concurrent_rollouts to None or 1 for the simulated "
-                    "video model"
+                    f"{threading.current_thread().name!r} ({type(exc).__name__}): a GL context is current on "
+                    "another thread (sim.render releases its own after each frame; something else left one "
+                    "current); set max_concurrent_rollouts to None or 1 for the simulated video model"
                 ) from exc
             raise
         finally:

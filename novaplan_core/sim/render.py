@@ -3,10 +3,19 @@
 MuJoCo's ``Renderer`` reads colour and depth in two separate render passes; on a
 software GL (llvmpipe) that doubles the cost of every video frame, so this class
 renders once and reads both buffers. Shadows and anti-aliasing are off.
+
+Each camera's GL context is current only while it draws (``GLContext.as_current``): left
+current, an EGL context stays bound to the thread that used it last, even after that
+thread exits, and no other thread can make it current. A camera collected on another
+thread (the cyclic GC runs on whichever thread allocates) then could not free its
+``MjrContext`` in its own context, and the ``MjrContext``'s destructor freed its GL names
+in the context current there instead: the live camera's offscreen framebuffer, after
+which every render returned the last image drawn (the same frame for every video frame).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Callable
@@ -19,7 +28,12 @@ from novaplan_core.errors import RenderError
 ExtraGeoms = Callable[[mujoco.MjvScene], None]
 """Callback that appends user geoms (e.g. the simulated hand) to the scene before drawing."""
 
-_GL_LOCK = threading.Lock()
+_GL_LOCK = threading.RLock()
+"""Serialises GL use. Re-entrant: a camera collected by the GC while this thread draws with another
+frees its resources in its own context (``as_current`` then restores the one drawing)."""
+_UNFREED: list[mujoco.MjrContext] = []
+"""``MjrContext``s whose GL context could not be made current to free them: kept, never destroyed,
+because their destructor would free their GL names in whatever context is current instead."""
 
 
 class RGBDCamera:
@@ -40,19 +54,20 @@ class RGBDCamera:
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._context: mujoco.MjrContext | None = None
         with _GL_LOCK:
             self._gl = mujoco.GLContext(width, height)
-            self._gl.make_current()
-            try:
-                self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-            except mujoco.FatalError as exc:
-                raise RenderError(
-                    f"offscreen OpenGL is unavailable ({exc}); MuJoCo chose its GL backend "
-                    f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}) when first imported: set "
-                    "MUJOCO_GL=egl (or osmesa) or import novaplan_core before mujoco, and install "
-                    "libegl1 libgl1-mesa-dri libopengl0 (or libosmesa6)"
-                ) from exc
-            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+            with self._gl.as_current():
+                try:
+                    self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+                except mujoco.FatalError as exc:
+                    raise RenderError(
+                        f"offscreen OpenGL is unavailable ({exc}); MuJoCo chose its GL backend "
+                        f"(MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}) when first imported: set "
+                        "MUJOCO_GL=egl (or osmesa) or import novaplan_core before mujoco, and install "
+                        "libegl1 libgl1-mesa-dri libopengl0 (or libosmesa6)"
+                    ) from exc
+                mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._zbuf = np.empty((height, width), dtype=np.float32)
         extent = model.stat.extent
@@ -66,10 +81,12 @@ class RGBDCamera:
     def render(self, data: mujoco.MjData, extra: ExtraGeoms | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Draw ``data`` (kinematics must be current) and return (rgb, depth).
 
-        Depth is metres along the optical axis; pixels that see nothing are 0.
+        Depth is metres along the optical axis; pixels that see nothing are 0. Any thread may call
+        this: the GL context is current on the calling thread only while it draws.
         """
-        with _GL_LOCK:
-            self._gl.make_current()
+        if self._context is None:
+            raise RenderError("this RGBDCamera was closed; make a new one to render")
+        with _GL_LOCK, self._gl.as_current():
             mujoco.mjv_updateScene(
                 self._model, data, self._option, None, self._camera,
                 mujoco.mjtCatBit.mjCAT_ALL, self._scene,
@@ -85,13 +102,28 @@ class RGBDCamera:
         return rgb, depth.astype(np.float32)
 
     def close(self) -> None:
+        """Free the GL resources (from any thread).
+
+        Raises:
+            RenderError: the GL context is current on another thread, so its ``MjrContext`` cannot be
+                freed; it is kept (``_UNFREED``) rather than freed in the wrong context.
+        """
         with _GL_LOCK:
-            if self._context is not None:
-                self._gl.make_current()
-                self._context.free()
-                self._context = None
-            if self._gl is not None:
-                self._gl.free()
+            context, self._context = getattr(self, "_context", None), None
+            gl = getattr(self, "_gl", None)
+            if context is not None and gl is not None:
+                with contextlib.ExitStack() as current:
+                    try:
+                        current.enter_context(gl.as_current())
+                    except Exception as exc:  # PyOpenGL's EGLError, mujoco's RuntimeError
+                        _UNFREED.append(context)
+                        raise RenderError(
+                            f"cannot free a camera's GL resources on thread {threading.current_thread().name!r}: "
+                            f"its GL context is current on another thread ({type(exc).__name__}); kept unfreed"
+                        ) from exc
+                    context.free()
+            if gl is not None:
+                gl.free()
                 self._gl = None
 
     def __del__(self) -> None:  # best effort; GL may already be gone at exit
