@@ -10,12 +10,19 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
+from novaplan_core.config import NovaPlanConfig, PlannerConfig
 from novaplan_core.sim.video_model import FlawRates, SimVideoModel
 from novaplan_core.sim.world import SimWorld
 from novaplan_core.types import Proposal
 
 CLEAN = FlawRates.none()
 
+
+LEAN_ROLLOUTS = 2
+"""L for the browser and end-to-end tests: two rollouts per proposal instead of the default 4.
+Every decision, panel and view is the same with fewer rollouts, and imagining and scoring them is
+most of what those tests spend; the default L is exercised by the planning tests and benchmarks."""
+LEAN_CFG = NovaPlanConfig(planner=PlannerConfig(rollouts_per_proposal=LEAN_ROLLOUTS))
 
 CHROMIUM = Path("/usr/bin/chromium")
 """Debian's Chromium, driven by playwright in the browser tests."""

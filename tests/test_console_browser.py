@@ -17,7 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
+from tests.helpers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    LEAN_CFG,
+    STAGE_CEILING_S,
+    UI_CEILING_MS,
+    UI_CEILING_S,
+    not_over,
+    wait_for,
+)
 
 SCREENSHOT = Path("/tmp/console.png")
 MIN_JOINT_CHANGE_RAD = 0.05
@@ -82,6 +91,7 @@ def test_operator_approves_and_arm_moves(tmp_path: Path) -> None:
         port=_free_port(),
         task_name="block_stacking",
         seed=0,
+        cfg=LEAN_CFG,
         runs_root=tmp_path / "runs",
         autostart=True,
     )

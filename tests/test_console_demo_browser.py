@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
+from tests.helpers import CHROMIUM, CHROMIUM_ARGS, LEAN_CFG, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, wait_for
 
 VIEWPORT = {"width": 1600, "height": 1000}
 """The demoer's browser window, CSS pixels."""
@@ -93,7 +93,7 @@ def demo(tmp_path_factory):
     from novaplan_core.sim.injection import parse_injections
 
     root = tmp_path_factory.mktemp("demo")
-    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0,
+    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0, cfg=LEAN_CFG,
                      runs_root=root / "runs", autostart=False, realtime_factor=0.0, api_port=None,
                      injections=parse_injections(["misplace@1"]))
 

@@ -26,7 +26,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
+from tests.helpers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    LEAN_CFG,
+    STAGE_CEILING_S,
+    UI_CEILING_MS,
+    UI_CEILING_S,
+    not_over,
+    wait_for,
+)
 
 VIEWER_WAIT_S = 3.0
 """How long a viewer's click is given to (wrongly) be submitted, seconds."""
@@ -55,7 +64,7 @@ def _free_port() -> int:
 def _console(tmp_path: Path):
     from app.console import ConsoleApp
 
-    return ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0,
+    return ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0, cfg=LEAN_CFG,
                       runs_root=tmp_path / "runs", autostart=True, realtime_factor=0.0, api_port=None)
 
 

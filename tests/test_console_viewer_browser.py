@@ -19,7 +19,16 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import CHROMIUM, CHROMIUM_ARGS, STAGE_CEILING_S, UI_CEILING_MS, UI_CEILING_S, not_over, wait_for
+from tests.helpers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    LEAN_CFG,
+    STAGE_CEILING_S,
+    UI_CEILING_MS,
+    UI_CEILING_S,
+    not_over,
+    wait_for,
+)
 
 VIEWPORT: Any = {"width": 1600, "height": 1000}
 """Browser viewport, CSS pixels: the size the issue was reported at."""
@@ -77,7 +86,7 @@ def test_rollout_viewer_rescore_pick_and_a_grasp_the_panel_follows(tmp_path: Pat
 
     from app.console import ConsoleApp
 
-    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0,
+    app = ConsoleApp(host="127.0.0.1", port=_free_port(), task_name="block_stacking", seed=0, cfg=LEAN_CFG,
                      runs_root=tmp_path / "runs", autostart=True, realtime_factor=0.0, api_port=None)
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)

@@ -21,7 +21,7 @@ from app.sim_serve.ports import ServePorts
 from app.sim_serve.serve import SimServe
 from novaplan_core.backends.handoff_cell import HandoffCell
 from novaplan_core.sim.tasks import make_task, make_world
-from tests.helpers import STAGE_CEILING_S
+from tests.helpers import LEAN_ROLLOUTS, STAGE_CEILING_S
 
 pytestmark = pytest.mark.slow
 
@@ -35,6 +35,7 @@ def test_a_stacking_episode_runs_through_the_services_without_the_simulator(tmp_
                "NOVAPLAN_HAND_FLOW_SERVER_URL": serve.urls["hand"], "NOVAPLAN_GRASPGEN_ENDPOINT": serve.urls["graspgen"]}
         proc = subprocess.run(
             [sys.executable, "-m", "app.cli", "run", "--task", "block_stacking", "--episodes", "1", "--seed", "1",
+             "--rollouts", str(LEAN_ROLLOUTS),
              "--backends", "services", "--handoff-dir", serve.urls["handoff"], "--runs-dir", str(tmp_path / "runs"),
              "--json"], env=env, capture_output=True, text=True, timeout=3 * STAGE_CEILING_S)
     finally:
