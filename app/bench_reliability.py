@@ -587,7 +587,7 @@ def run_reliability_benchmark(cfg: ReliabilityBenchConfig | None = None, *, runs
     t0 = time.perf_counter()
     say(f"trajectories: {cfg.trajectories} corruptions through the safety check")
     traj = measure_trajectories(cfg.trajectories, cfg.seed)
-    say(f"kills: one {cfg.kill_task} episode killed {cfg.kills} times, checked and resumed after each")
+    say(f"kills: {cfg.kill_task} episodes killed {cfg.kills} times, checked and resumed after each")
     kills = kill_and_resume(runs / "killed", cfg, progress=say) if cfg.kills > 0 else {
         "kills": 0, "runs_readable": 0, "resumed_to_end": None}
     say(f"API: {cfg.api_requests} generated requests against the live API (runs of this benchmark)")

@@ -141,6 +141,38 @@ def world_table(data: dict, source: str) -> str:
     return (_table(rows) + "\n" + f"Medians over {data['repeats']} repeats. " + machine_line(data, source) + "\n")
 
 
+def reliability_table(data: dict, source: str) -> str:
+    """``bench reliability``: each part's count in that run against its target."""
+    det = data.get("details", {})
+    api, kills, estop = det.get("api", {}), det.get("kills", {}), det.get("estop", {})
+    met = data.get("targets_met", {})
+    schema, live = api.get("schemathesis", {}), api.get("live", {})
+    episodes = kills.get("episodes") or []
+    ended = len(kills.get("ended_before_kill") or [])
+    finished = sum(bool(e.get("resumed_to_end")) for e in episodes)
+
+    def ok(name: str) -> str:
+        return "met" if met.get(name) else "**not met**"
+
+    rows = [
+        ("part", "counted in this run", "target", "target met"),
+        ("corrupted trajectories refused by the safety check",
+         f"{data['trajectories_refused']}/{data['trajectories_corrupted']}", "all", ok("trajectories")),
+        ("fuzzed API requests answered 5xx (schemathesis over the schema + generated against a live server)",
+         f"{data['api_5xx']} of {data['api_requests']} ({schema.get('api_requests', '?')} + {live.get('api_requests', '?')})",
+         "0 of ≥ 2000", ok("api")),
+        ("`kill -9` at random moments: run readable in `export-rrd` and Replay after each",
+         f"{data['runs_readable']}/{data['kills']} ({len(episodes)} episode(s); {ended} ended before a kill came; "
+         f"{finished}/{len(episodes)} resumed to their end)", f"{data.get('config', {}).get('kills', 10)}/"
+         f"{data.get('config', {}).get('kills', 10)}", ok("kills")),
+        ("E-STOP through the API during a paced motion → hold commanded",
+         f"median {estop.get('estop_to_hold_ms')} ms (max {estop.get('estop_max_ms')} ms, "
+         f"{len(estop.get('estop_trials_ms', []))} presses)", f"≤ {estop.get('estop_target_ms')} ms", ok("estop")),
+    ]
+    return (_table(rows) + "\n" + f"Whole run {data.get('wall_s', 0) / 60:.1f} min. " + machine_line(data, source)
+            + "\n")
+
+
 @dataclass(frozen=True)
 class Section:
     """One generated README section."""
@@ -155,6 +187,7 @@ SECTIONS: dict[str, Section] = {
     "core": Section("core.json", core_table),
     "step": Section("step.json", step_table),
     "sweep": Section("core_sweep.json", sweep_table),
+    "reliability": Section("reliability.json", reliability_table),
 }
 """README section NAME -> where its numbers come from and how they are drawn."""
 
