@@ -21,7 +21,9 @@ def test_ten_kills_leave_a_readable_run_that_resume_finishes(tmp_path: Path) -> 
     from app.bench_reliability import ReliabilityBenchConfig, kill_and_resume
     from novaplan_core.episode import read_events
 
-    cfg = ReliabilityBenchConfig(kills=10, kill_max_delay_s=60.0, seed=0)
+    # Kills come within 8 s of each (resumed) run's first event: ten of them fit in one or two episodes,
+    # and the two after a completed step (``kills_after_a_step``) carry the episode forward.
+    cfg = ReliabilityBenchConfig(kills=10, kill_max_delay_s=8.0, seed=0)
     out = kill_and_resume(tmp_path / "runs", cfg)
     log = out["kill_log"]
     assert out["kills"] == len(log) == 10  # an episode that ended first handed its kills to a new one
