@@ -25,16 +25,36 @@ def openai_fake_server():
         yield fk
 
 
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Longest files first: browser files, then slow ones, then the rest, each file kept whole and in order.
+LONGEST_FILES = (
+    "tests/test_scorer_precision.py",
+    "tests/test_console_overrides_browser.py",
+    "tests/test_services_episode.py",
+    "tests/test_console_demo_browser.py",
+    "tests/test_decisions.py",
+    "tests/test_console_browser.py",
+    "tests/test_kill_resume.py",
+    "tests/test_console_viewer_browser.py",
+    "tests/test_bench_console.py",
+    "tests/test_drawer_tasks.py",
+    "tests/test_services_console.py",
+    "tests/test_goal_grammar.py",
+)
+"""The files that take longest, longest first (from the suite's ``--durations`` lists on a 2-core
+machine). Only the order matters: a file missing here is placed by its markers."""
 
-    pytest-xdist (``--dist loadfile``) hands files to workers in this order; a long file left for the end
-    would run alone while the other workers idle.
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Longest files first: ``LONGEST_FILES`` in order, then browser files, then slow ones, then the rest,
+    each file kept whole and in order.
+
+    pytest-xdist (``--dist loadfile --no-loadscope-reorder``, see scripts/test.sh) hands files to workers in
+    this order; a long file left for the end would run alone while the other workers idle.
     """
 
     def file_of(item: pytest.Item) -> str:
         return item.nodeid.split("::", 1)[0]
 
+    listed = {f: k for k, f in enumerate(LONGEST_FILES)}
     rank: dict[str, int] = {}
     first: dict[str, int] = {}
     for i, item in enumerate(items):
@@ -42,4 +62,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         weight = 2 if item.get_closest_marker("browser") else 1 if item.get_closest_marker("slow") else 0
         rank[f] = max(rank.get(f, 0), weight)
         first.setdefault(f, i)
-    items.sort(key=lambda item: (-rank[file_of(item)], first[file_of(item)]))
+    items.sort(key=lambda item: (listed.get(file_of(item), len(listed)), -rank[file_of(item)],
+                                 first[file_of(item)]))
