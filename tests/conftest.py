@@ -29,18 +29,23 @@ LONGEST_FILES = (
     "tests/test_scorer_precision.py",
     "tests/test_console_overrides_browser.py",
     "tests/test_services_episode.py",
-    "tests/test_console_demo_browser.py",
-    "tests/test_decisions.py",
-    "tests/test_console_browser.py",
-    "tests/test_kill_resume.py",
-    "tests/test_console_viewer_browser.py",
-    "tests/test_bench_console.py",
     "tests/test_drawer_tasks.py",
-    "tests/test_services_console.py",
+    "tests/test_console_demo_browser.py",
+    "tests/test_safety_fuzz.py",
+    "tests/test_failure_modes.py",
+    "tests/test_kill_resume.py",
+    "tests/test_console_browser.py",
+    "tests/test_hard_flaws.py",
+    "tests/test_models_inprocess.py",
+    "tests/test_decisions.py",
     "tests/test_goal_grammar.py",
+    "tests/test_console_viewer_browser.py",
+    "tests/test_recording.py",
+    "tests/test_sim_actions.py",
+    "tests/test_bench_console.py",
 )
-"""The files that take longest, longest first (from the suite's ``--durations`` lists on a 2-core
-machine). Only the order matters: a file missing here is placed by its markers."""
+"""The files that take longest, longest first (per-file sums of a whole run's ``--durations 0`` on the
+2-core machine, 2026-12-21). Only the order matters: a file missing here is placed by its markers."""
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
