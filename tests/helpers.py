@@ -96,3 +96,16 @@ def truth_motion_cam(sidecar: dict, T_world_cam: np.ndarray) -> np.ndarray:
 def world_and_video(seed: int = 0, flaws: FlawRates = CLEAN) -> tuple[SimWorld, SimVideoModel]:
     world = SimWorld(seed)
     return world, SimVideoModel(world, flaws)
+
+
+def water_plant_layout(task_seed: int) -> tuple[Any, Any]:
+    """(world, observation) of the water_plant layout for ``task_seed``, reset as an episode resets it.
+
+    Callers cache it per module (``functools.cache``), so no two files share a world.
+    """
+    from novaplan_core.sim.tasks import make_task, world_for
+
+    task = make_task("water_plant", task_seed)
+    world = world_for(task, task_seed, None)
+    world.reset(task_seed, layout=task.layout())
+    return world, world.observe()

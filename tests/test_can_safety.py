@@ -19,8 +19,8 @@ from novaplan_core.planning.grounding import JAW_HALF_TURN, GroundedMotion, half
 from novaplan_core.robot.collision_model import PerceivedCollisionModel, RobotGeometry
 from novaplan_core.sim.imagined_motion import mat_of
 from novaplan_core.sim.props import WateringCan
-from novaplan_core.sim.tasks import make_task, world_for
 from novaplan_core.sim.tasks.water_plant import CAN, POT
+from tests.helpers import water_plant_layout
 
 CAN_NAME = "cyan watering can"
 SPOUT_RADIUS_M = 0.008
@@ -33,12 +33,8 @@ ON_BODY_TOL_M = 0.005
 """A body point (a dark speckle the colour mask leaves out) lies this close to the body's cylinder, metres."""
 
 
-@functools.cache
-def _layout(task_seed: int):
-    task = make_task("water_plant", task_seed)
-    world = world_for(task, task_seed, None)
-    world.reset(task_seed, layout=task.layout())
-    return world, world.observe()
+_layout = functools.cache(water_plant_layout)
+"""(world, observation) of the task's layout for a seed, once per seed in this file."""
 
 
 def _spout_distance(world, pts: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from novaplan_core.sim.tasks import make_task, world_for
 from novaplan_core.sim.tasks.water_plant import CAN
 from novaplan_core.sim.video_model import SimVideoModel
 from novaplan_core.types import Proposal
+from tests.helpers import water_plant_layout
 
 SEEDS = (1000, 1001, 1003)
 """Rollout seeds of clean pours on the task's seed-0 layout (1002 is an occlusion flaw)."""
@@ -63,13 +64,8 @@ def scene():
     return world, obs, cfg, out
 
 
-@functools.cache
-def _layout(task_seed: int):
-    """(world, observation) of the task's layout for ``task_seed``, reset as an episode resets it."""
-    task = make_task("water_plant", task_seed)
-    world = world_for(task, task_seed, None)
-    world.reset(task_seed, layout=task.layout())
-    return world, world.observe()
+_layout = functools.cache(water_plant_layout)
+"""(world, observation) of the task's layout for a seed, once per seed in this file."""
 
 
 def _pour(task_seed: int, rollout_seed: int):
