@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from novaplan_core.perception.observation_pass import per_observation
 from novaplan_core.perception.pointcloud import depth_to_points, transform_points
 from novaplan_core.perception.scene_state import MIN_OBJECT_PIXELS, PerceivedObject, mask_points_world
-from novaplan_core.perception.segmentation import HsvBox, colour_mask, colour_of
+from novaplan_core.perception.segmentation import HsvBox, colour_mask, colour_of, in_hsv_box
 from novaplan_core.types import Observation
 
 CAN_EXTENT_M = 0.15
@@ -94,8 +94,7 @@ def can_attachment_points(obs: Observation, name: str, above_z_m: float) -> np.n
     can = perceive_can(obs, name)
     if can is None:
         return np.zeros((0, 3))
-    lo, hi = SPOUT_HSV
-    dark = cv2.inRange(cv2.cvtColor(obs.rgb, cv2.COLOR_RGB2HSV), np.array(lo, np.uint8), np.array(hi, np.uint8)) > 0
+    dark = in_hsv_box(obs.rgb, SPOUT_HSV, "can_attachment_points") > 0
     pts_cam, _ = depth_to_points(obs.depth, obs.intrinsics, mask=dark)
     pts = transform_points(obs.T_world_cam, pts_cam)
     pts = pts[(pts[:, 2] > above_z_m) & (np.linalg.norm(pts - can.centroid, axis=1) < ATTACHED_REACH_M)]

@@ -76,15 +76,20 @@ and the coloured blocks (S >= 130). Measured on the simulated hand: 99% of its p
 none of the hand-free scene does."""
 
 
+def in_hsv_box(rgb: np.ndarray, box: HsvBox, what: str) -> np.ndarray:
+    """(H, W) uint8 mask (255 inside) of the pixels of an (H, W, 3) uint8 RGB image whose OpenCV HSV lies
+    in ``box``; PerceptionError naming ``what`` for any other image."""
+    lo, hi = box
+    return cv2.inRange(_hsv(rgb, what), np.array(lo, np.uint8), np.array(hi, np.uint8))
+
+
 def skin_mask(rgb: np.ndarray) -> np.ndarray:
     """(H, W) bool mask of skin-coloured pixels (a hand), thin boundary blends removed.
 
     Args:
         rgb: (H, W, 3) uint8 RGB image.
     """
-    hsv = _hsv(rgb, "skin_mask")
-    lo, hi = SKIN_HSV
-    mask = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+    mask = in_hsv_box(rgb, SKIN_HSV, "skin_mask")
     # A red or yellow block's anti-aliased edge against the table blends to skin-like
     # saturation, but only one pixel wide: an opening removes it and keeps fingers.
     return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
