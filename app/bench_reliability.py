@@ -388,9 +388,12 @@ def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
     ended: list[dict] = []
     readable = 0
     max_attempts = 3 * cfg.kills + 3  # an episode per attempt at worst: a bound, never an endless loop
-    for _attempt in range(max_attempts):
-        if len(kills) >= cfg.kills:
-            break
+    attempts = 0
+    while len(kills) < cfg.kills:
+        attempts += 1
+        if attempts > max_attempts:
+            raise NovaPlanError(f"only {len(kills)} of {cfg.kills} kills in {max_attempts} attempts: every "
+                                f"episode ended within its random delay (kill_max_delay_s={cfg.kill_max_delay_s})")
         k = len(kills)
         if run_dir is None:  # a new episode
             seed = cfg.seed + len(run_dirs)
@@ -446,10 +449,6 @@ def kill_and_resume(runs_root: Path, cfg: ReliabilityBenchConfig,
         say(f"kill {k + 1}/{cfg.kills} after {delay:.1f} s: {'readable' if ok else 'NOT readable: ' + note}; "
             f"last completed step {state}")
         cmd = _novaplan("resume", str(run_dir), "--json")
-    else:
-        if len(kills) < cfg.kills:
-            raise NovaPlanError(f"only {len(kills)} of {cfg.kills} kills in {max_attempts} attempts: every "
-                                f"episode ended within its random delay (kill_max_delay_s={cfg.kill_max_delay_s})")
     episodes = [_resume_to_end(d, cfg, env, scratch, say) for d in run_dirs]
     return {"kills": len(kills), "runs_readable": readable,
             "resumed_to_end": bool(episodes) and all(e["resumed_to_end"] for e in episodes),
