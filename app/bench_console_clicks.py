@@ -42,8 +42,9 @@ CHROMIUM_ARGS = (
 """Headless flags under which WebGL works here (software ANGLE) and nothing phones home."""
 PAGE_LOAD_TIMEOUT_MS = 90_000
 """The viser client bundle and the first websocket sync of the console's scene, milliseconds."""
-CLICK_TIMEOUT_S = 20.0
-"""Longest wait for one click to be acknowledged or a button to be re-enabled, seconds."""
+CLICK_TIMEOUT_S = 180.0
+"""Longest wait for one click to be acknowledged or a button to be re-enabled, seconds: a ceiling that
+stops a hung run, not a target (a click slower than this on a loaded machine is still measured)."""
 
 
 _STAMP_CLICKS = """() => {
@@ -90,6 +91,7 @@ def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfi
         visible: With ``disables``, gets each timed click's page-side click -> button shown disabled, ms.
         label: The button's text (for the page-side observer of ``visible``).
     """
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import expect
 
     page.evaluate(_STAMP_CLICKS)
@@ -98,8 +100,12 @@ def _click_series(page, button, acks: queue.Queue[float], cfg: ConsoleBenchConfi
     out = []
     for k in range(cfg.warmup_clicks + cfg.clicks):
         ready()
-        expect(button).to_be_enabled(timeout=CLICK_TIMEOUT_S * 1e3)
-        button.click(timeout=CLICK_TIMEOUT_S * 1e3)
+        try:
+            expect(button).to_be_enabled(timeout=CLICK_TIMEOUT_S * 1e3)
+            button.click(timeout=CLICK_TIMEOUT_S * 1e3)
+        except (AssertionError, PlaywrightTimeout) as exc:
+            raise NovaPlanError(f"click {k + 1}: the {label or 'timed'} button was not enabled and clickable "
+                                f"within {CLICK_TIMEOUT_S:.0f} s ({type(exc).__name__})") from exc
         try:
             t_ack = acks.get(timeout=CLICK_TIMEOUT_S)
         except queue.Empty as exc:

@@ -201,10 +201,14 @@ def test_approve_sends_the_star_moved_by_a_click_in_3d(demo: Demo) -> None:
 
     # Click the block's centre as the page's 3D view shows it: the click's ray hits its visible face.
     x, y = _screen_point(app, page, _blue_block_centre(app, str(request.payload["object"])))
+    panel.clicked_px = None
     page.mouse.click(x, y)
-    demo.wait(lambda: [float(panel.u.value), float(panel.v.value)] != original,
-              f"the star to move after the click at ({x:.0f}, {y:.0f})")
-    moved = [float(panel.u.value), float(panel.v.value)]
+
+    def clicked() -> list[float] | None:  # both fields hold the click's pixel (they update one after the other)
+        uv = [float(panel.u.value), float(panel.v.value)]
+        return uv if panel.clicked_px is not None and uv == list(panel.clicked_px) else None
+
+    moved = demo.wait(clicked, f"the u and v fields to take the pixel of the click at ({x:.0f}, {y:.0f})")
 
     def shown() -> list[float] | None:  # the u / v the page's fields show
         values = []

@@ -94,6 +94,9 @@ class RecoveryPanel(KindPanel):
         self._baseline: dict[str, Any] = {}
         self._marker: Any = None
         self._marker_label: Any = None
+        self.clicked_px: tuple[float, float] | None = None
+        """The contact pixel of the last click in the 3D view (set before the u and v fields, which update
+        one after the other), or None before any click."""
         gui = server.gui
         with self.panel_folder(gui, "Recovery"):
             self.info = gui.add_markdown("_No recovery pending._")
@@ -219,7 +222,8 @@ class RecoveryPanel(KindPanel):
         uv = pixel_from_ray(self._obs, np.asarray(event.ray_origin), np.asarray(event.ray_direction))
         if uv is None:
             return
-        self.u.value, self.v.value = round(uv[0], 1), round(uv[1], 1)  # type: ignore[misc]  # viser's setter
+        self.clicked_px = (round(uv[0], 1), round(uv[1], 1))
+        self.u.value, self.v.value = self.clicked_px  # type: ignore[misc]  # viser's setter
         if self.mode.value != "non_prehensile":
             self.mode.value = "non_prehensile"  # type: ignore[misc]  # viser's setter
 
