@@ -89,12 +89,14 @@ class RGBDCamera:
         self._zbuf = np.empty((height, width), dtype=np.float32)
         self._layer_ids = (np.flatnonzero(model.geom_group == layer_group) if layer_group is not None
                            else np.zeros(0, dtype=int))
-        self._layer_option = self._rest_option = None
+        self._layered: tuple[mujoco.MjvOption, mujoco.MjvOption] | None = None
+        """The options that draw the layer alone and the rest of the scene; None: one pass."""
         if self._layer_ids.size:
-            self._layer_option, self._rest_option = mujoco.MjvOption(), mujoco.MjvOption()
+            layer, rest = mujoco.MjvOption(), mujoco.MjvOption()
             for g in range(len(self._option.geomgroup)):
-                self._layer_option.geomgroup[g] = int(g == layer_group)
-                self._rest_option.geomgroup[g] = int(self._option.geomgroup[g] and g != layer_group)
+                layer.geomgroup[g] = int(g == layer_group)
+                rest.geomgroup[g] = int(self._option.geomgroup[g] and g != layer_group)
+            self._layered = (layer, rest)
         self._layer_key: bytes | None = None
         """The layer's poses, colours and lights at the last render."""
         self._layer: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -149,24 +151,22 @@ class RGBDCamera:
     def _draw(self, data: mujoco.MjData, extra: ExtraGeoms | None) -> tuple[np.ndarray, np.ndarray]:
         """The frame (rgb, window depth), top row first: one pass, or the rest of the scene over the
         cached layer (see the module docstring)."""
-        if self._layer_option is not None and self._rest_option is not None and self._composite(data, extra):
-            pass
-        else:
+        if self._layered is None or not self._composite(data, extra, *self._layered):
             self._pass(data, self._option, extra)
         return np.flipud(self._rgb).copy(), np.flipud(self._zbuf).copy()
 
-    def _composite(self, data: mujoco.MjData, extra: ExtraGeoms | None) -> bool:
+    def _composite(self, data: mujoco.MjData, extra: ExtraGeoms | None, layer_option: mujoco.MjvOption,
+                   rest_option: mujoco.MjvOption) -> bool:
         """Draw the rest of the scene over the cached layer into the read buffers; False when the
         layer moved since the last frame or a see-through geom rules the layer out."""
-        assert self._layer_option is not None and self._rest_option is not None
         key = self._key(data)
         still, self._layer_key = key == self._layer_key, key
         if not still:
             self._layer = None
             return False
         if self._layer is None:
-            if not self._pass(data, self._layer_option, None, opaque_only=True):
-                self._layer_option = None  # a see-through layer: one pass from now on
+            if not self._pass(data, layer_option, None, opaque_only=True):
+                self._layered = None  # a see-through layer: one pass from now on
                 return False
             z = self._zbuf.ravel()
             cover = np.flatnonzero(z < 1.0)  # the pixels the layer covers
@@ -174,7 +174,7 @@ class RGBDCamera:
             hit = False
         else:
             hit = True
-        if not self._pass(data, self._rest_option, extra, opaque_only=True):
+        if not self._pass(data, rest_option, extra, opaque_only=True):
             return False
         self.layer_hits += hit
         cover, layer_rgb, layer_z = self._layer
