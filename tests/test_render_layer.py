@@ -57,20 +57,20 @@ def _same(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) ->
     return float(np.any(a[0] != b[0], axis=2).mean()), float(np.abs(a[1] - b[1]).max())
 
 
-def _rest_only(world: SimWorld, d: mujoco.MjData, extra=None) -> np.ndarray:
-    """The image without the layer's geoms (group 2 hidden)."""
+@pytest.fixture(scope="module")
+def rest_camera(world: SimWorld):
+    """A one-pass camera that hides the layer's geoms (group 2)."""
     cam = RGBDCamera(world.model, world.scene.camera_id, WIDTH, HEIGHT, layer_group=None)
     cam._option.geomgroup[LAYER_GROUP] = 0
-    try:
-        return cam.render(d, extra)[0]
-    finally:
-        cam.close()
+    yield cam
+    cam.close()
 
 
-def _arm_pixel(world: SimWorld, d: mujoco.MjData, single: RGBDCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _arm_pixel(world: SimWorld, d: mujoco.MjData, single: RGBDCamera,
+               rest: RGBDCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(the arm's pixel mask, the world point seen at its median pixel, the camera's centre)."""
     rgb, depth = single.render(d)
-    arm = np.any(rgb != _rest_only(world, d), axis=2) & (depth > 0)
+    arm = np.any(rgb != rest.render(d)[0], axis=2) & (depth > 0)
     assert arm.mean() > 0.01, arm.mean()  # the arm is in the image
     vs, us = np.nonzero(arm)
     k = np.argsort(us)[len(us) // 2]
@@ -82,10 +82,10 @@ def _arm_pixel(world: SimWorld, d: mujoco.MjData, single: RGBDCamera) -> tuple[n
     return arm, T[:3, :3] @ p_cam + T[:3, 3], T[:3, 3].copy()
 
 
-def test_a_still_arm_is_drawn_from_the_layer_with_the_single_pass_image(world, cameras):
+def test_a_still_arm_is_drawn_from_the_layer_with_the_single_pass_image(world, cameras, rest_camera):
     layered, single = cameras
     d = world.copy_data()
-    arm, point, eye = _arm_pixel(world, d, single)
+    arm, point, eye = _arm_pixel(world, d, single, rest_camera)
     adr = world.scene.free_qpos_adr["block_blue"]
     covered = {"front": 0, "behind": 0}  # arm pixels the hand hid
     hidden = {"front": 0, "behind": 0}  # hand pixels the arm hid
@@ -100,7 +100,7 @@ def test_a_still_arm_is_drawn_from_the_layer_with_the_single_pass_image(world, c
         assert diff == 0.0 and depth == 0.0, (k, diff, depth)
         side = "front" if t > 0 else "behind"
         over_arm = np.any(ref[0] != single.render(d)[0], axis=2) & arm  # the hand seen on the arm
-        behind_arm = np.any(_rest_only(world, d, hand) != _rest_only(world, d), axis=2) & arm & ~over_arm
+        behind_arm = np.any(rest_camera.render(d, hand)[0] != rest_camera.render(d)[0], axis=2) & arm & ~over_arm
         covered[side] += int(over_arm.sum())
         hidden[side] += int(behind_arm.sum())
     assert layered.layer_hits == FRAMES - 2  # the first frame sees the arm once, the second draws the layer
