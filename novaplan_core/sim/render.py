@@ -121,8 +121,9 @@ class RGBDCamera:
         if self._context is None:
             raise RenderError("this RGBDCamera was closed; make a new one to render")
         with _GL_LOCK, self._gl.as_current():
-            rgb, z32 = self._draw(data, extra)
-        z = z32.astype(np.float64)
+            self._draw(data, extra)
+            rgb = np.flipud(self._rgb).copy()
+            z = np.flipud(self._zbuf).astype(np.float64)
         depth = self._near * self._far / (self._far - z * (self._far - self._near))
         depth[~np.isfinite(depth) | (depth >= 0.99 * self._far) | (depth <= 0)] = 0.0
         return rgb, depth.astype(np.float32)
@@ -148,12 +149,11 @@ class RGBDCamera:
             data.geom_xpos[ids], data.geom_xmat[ids], self._model.geom_rgba[ids], data.light_xpos,
             data.light_xdir, data.cam_xpos[cam], data.cam_xmat[cam]))
 
-    def _draw(self, data: mujoco.MjData, extra: ExtraGeoms | None) -> tuple[np.ndarray, np.ndarray]:
-        """The frame (rgb, window depth), top row first: one pass, or the rest of the scene over the
-        cached layer (see the module docstring)."""
+    def _draw(self, data: mujoco.MjData, extra: ExtraGeoms | None) -> None:
+        """The frame into the read buffers: one pass, or the rest of the scene over the cached layer
+        (see the module docstring)."""
         if self._layered is None or not self._composite(data, extra, *self._layered):
             self._pass(data, self._option, extra)
-        return np.flipud(self._rgb).copy(), np.flipud(self._zbuf).copy()
 
     def _composite(self, data: mujoco.MjData, extra: ExtraGeoms | None, layer_option: mujoco.MjvOption,
                    rest_option: mujoco.MjvOption) -> bool:
